@@ -1,0 +1,207 @@
+"""Every player's cost and its quadratic approximation around a trajectory.
+
+Player i (arm i) pays, at every knot, weighted by dt:
+
+* self-collision: sum over its non-adjacent capsule pairs of 1/2 w_s max(0, d_s - d)^2;
+* inter-arm: sum over its capsules and every other arm's of 1/2 w_t max(0, d_s - d)^2;
+* environment: sum over its capsules and the floor / obstacles / other bases of
+  1/2 w_e max(0, d_s - d)^2;
+* control: 1/2 lambda_c |u_i|^2 (or a pseudo-Huber loss, for the paper's ablation);
+* limits the paper leaves implicit: hinge-squared penalties where |qd| exceeds a fraction of
+  the velocity limit, q comes near the position limits, or |u| exceeds the acceleration limit;
+
+plus the terminal goal cost 1/2 beta |q_i(T) - g_i|^2 + 1/2 beta_v |qd_i(T)|^2 (the second
+term makes the plan end at rest). With ``running_goal`` the goal term is paid at every knot
+instead (the paper's ablation).
+
+Summing per-pair hinge penalties (rather than the paper's min over pairs) keeps the cost
+smooth where the closest pair changes. Hessians are Gauss-Newton: w grad(d) grad(d)' for an
+active pair, so every player's Q is positive semi-definite and R positive definite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .collision import CellCollision, CellDistances
+from .dynamics import split_state
+from .lq_game import LQGame
+from .problem import Problem
+from .robot import DOF
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    safety_margin: float = 0.05  # d_s (m)
+    self_collision: float = 2.0e4  # w_s; 0 disables the term (paper's ablation)
+    inter_arm: float = 2.0e4  # w_t
+    environment: float = 2.0e4  # w_e
+    control: float = 1.0  # lambda_c
+    pseudo_huber_delta: float | None = None  # None: quadratic control cost
+    goal: float = 2.0e3  # beta (terminal) or running goal weight
+    rest: float = 2.0e2  # beta_v: terminal velocity
+    running_goal: bool = False
+    velocity: float = 1.0e3
+    velocity_fraction: float = 0.9  # penalize |qd| above this fraction of the limit
+    position: float = 1.0e3
+    position_margin: float = 0.05  # rad inside the position limits
+    acceleration: float = 1.0e2
+    acceleration_fraction: float = 0.9
+
+
+@dataclass
+class CostEvaluation:
+    costs: np.ndarray  # (N,) total cost of every player
+    distances: CellDistances
+    game: LQGame | None = None  # quadratic approximation (when derivatives were requested)
+    breakdown: dict[str, np.ndarray] | None = None  # term -> (N,) cost
+
+
+def _hinge(d: np.ndarray, margin: float) -> np.ndarray:
+    return np.maximum(margin - d, 0.0)  # d = +inf (culled pairs) gives 0
+
+
+class GameCost:
+    """The N players' costs for one problem."""
+
+    def __init__(self, problem: Problem, cell: CellCollision, weights: CostWeights):
+        self.problem, self.cell, self.w = problem, cell, weights
+        self.n = problem.n_arms
+        self.dt = problem.dt
+        self.goal = np.array([a.goal for a in problem.arms])  # (N, 6)
+        lim = problem.robot.limits
+        self.v_lim = lim.velocity * weights.velocity_fraction
+        self.a_lim = lim.acceleration * weights.acceleration_fraction
+        self.q_lo = lim.position_lower + weights.position_margin
+        self.q_hi = lim.position_upper - weights.position_margin
+        self.collision_scale = 1.0  # raised by the solver when a converged plan still collides
+
+    def evaluate(self, X: np.ndarray, U: np.ndarray, derivatives: bool = True) -> CostEvaluation:
+        w, dt, N = self.w, self.dt, self.n
+        T = U.shape[0]
+        q, qd = split_state(X, N)  # (T+1, N, 6)
+        u = U.reshape(T, N, DOF)
+        dist = self.cell.evaluate(q, gradients=derivatives)
+        n = 2 * DOF * N
+        costs = {}
+        if derivatives:
+            Q = np.zeros((T + 1, N, n, n))
+            l = np.zeros((T + 1, N, n))
+        knot_w = np.full(T + 1, dt)  # collision and limit penalties at every knot, times dt
+        ds = w.safety_margin
+        scale = self.collision_scale
+
+        def own_block(weight: float, d: np.ndarray, g: np.ndarray | None, name: str) -> None:
+            """Pairs that only involve arm i's joints: d (M, N, K), g (M, N, K, 6)."""
+            if d.shape[-1] == 0 or weight == 0:
+                costs[name] = np.zeros(N)
+                return
+            a = _hinge(d, ds)
+            ww = weight * scale * knot_w[:, None, None]
+            costs[name] = 0.5 * np.einsum("m,mnk->n", knot_w, weight * scale * a * a)
+            if derivatives:
+                grad = np.einsum("mnk,mnkj->mnj", -ww * a, g)
+                hess = np.einsum("mnk,mnki,mnkj->mnij", ww * (a > 0), g, g)
+                for i in range(N):
+                    s = slice(2 * DOF * i, 2 * DOF * i + DOF)
+                    l[:, i, s] += grad[:, i]
+                    Q[:, i, s, s] += hess[:, i]
+
+        own_block(w.self_collision, dist.self_.d, dist.self_.grad, "self")
+        own_block(w.environment, dist.env.d, dist.env.grad, "environment")
+
+        # Inter-arm pairs: both arms' players pay, and each player's Hessian couples both arms.
+        inter_cost = np.zeros(N)
+        if len(self.cell.arm_pairs) and w.inter_arm > 0:
+            a = _hinge(dist.inter.d, ds)  # (M, P, K)
+            per_pair = 0.5 * np.einsum("m,mpk->p", knot_w, w.inter_arm * scale * a * a)
+            if derivatives:
+                ww = w.inter_arm * scale * knot_w[:, None, None]
+                ga, gb = dist.inter.grad, dist.inter.grad_b
+                act = ww * (a > 0)
+                la = np.einsum("mpk,mpkj->mpj", -ww * a, ga)
+                lb = np.einsum("mpk,mpkj->mpj", -ww * a, gb)
+                haa = np.einsum("mpk,mpki,mpkj->mpij", act, ga, ga)
+                hab = np.einsum("mpk,mpki,mpkj->mpij", act, ga, gb)
+                hbb = np.einsum("mpk,mpki,mpkj->mpij", act, gb, gb)
+            for p, (ia, ib) in enumerate(self.cell.arm_pairs):
+                inter_cost[ia] += per_pair[p]
+                inter_cost[ib] += per_pair[p]
+                if derivatives:
+                    sa = slice(2 * DOF * ia, 2 * DOF * ia + DOF)
+                    sb = slice(2 * DOF * ib, 2 * DOF * ib + DOF)
+                    for player in (ia, ib):
+                        l[:, player, sa] += la[:, p]
+                        l[:, player, sb] += lb[:, p]
+                        Q[:, player, sa, sa] += haa[:, p]
+                        Q[:, player, sa, sb] += hab[:, p]
+                        Q[:, player, sb, sa] += np.swapaxes(hab[:, p], 1, 2)
+                        Q[:, player, sb, sb] += hbb[:, p]
+        costs["inter_arm"] = inter_cost
+
+        # Velocity and position limits (diagonal).
+        over_v = np.maximum(np.abs(qd) - self.v_lim, 0.0)
+        over_hi = np.maximum(q - self.q_hi, 0.0)
+        over_lo = np.maximum(self.q_lo - q, 0.0)
+        costs["limits"] = 0.5 * np.einsum(
+            "m,mnj->n", knot_w, w.velocity * over_v ** 2 + w.position * (over_hi ** 2 + over_lo ** 2))
+
+        # Goal.
+        err = q - self.goal
+        if w.running_goal:
+            costs["goal"] = 0.5 * w.goal * np.einsum("m,mnj->n", knot_w[:-1], err[:-1] ** 2)
+        else:
+            costs["goal"] = 0.5 * w.goal * np.sum(err[-1] ** 2, axis=-1)
+        costs["rest"] = 0.5 * w.rest * np.sum(qd[-1] ** 2, axis=-1)
+
+        # Control.
+        over_a = np.maximum(np.abs(u) - self.a_lim, 0.0)
+        if w.pseudo_huber_delta:
+            delta = w.pseudo_huber_delta
+            root = np.sqrt(1.0 + (u / delta) ** 2)
+            costs["control"] = dt * np.sum(w.control * delta ** 2 * (root - 1.0), axis=(0, 2))
+        else:
+            costs["control"] = 0.5 * dt * w.control * np.sum(u * u, axis=(0, 2))
+        costs["control"] = costs["control"] + 0.5 * dt * w.acceleration * np.sum(over_a ** 2, axis=(0, 2))
+
+        total = sum(costs.values())
+        if not derivatives:
+            return CostEvaluation(total, dist, breakdown=costs)
+
+        for i in range(N):
+            sq = slice(2 * DOF * i, 2 * DOF * i + DOF)
+            sv = slice(2 * DOF * i + DOF, 2 * DOF * (i + 1))
+            kw = knot_w[:, None]
+            l[:, i, sv] += kw * w.velocity * over_v[:, i] * np.sign(qd[:, i])
+            l[:, i, sq] += kw * w.position * (over_hi[:, i] - over_lo[:, i])
+            dv = kw * w.velocity * (over_v[:, i] > 0)
+            dp = kw * w.position * ((over_hi[:, i] > 0) | (over_lo[:, i] > 0))
+            idx_v = np.arange(sv.start, sv.stop)
+            idx_q = np.arange(sq.start, sq.stop)
+            Q[:, i, idx_v, idx_v] += dv
+            Q[:, i, idx_q, idx_q] += dp
+            if w.running_goal:
+                l[:-1, i, sq] += kw[:-1] * w.goal * err[:-1, i]
+                Q[:-1, i, idx_q, idx_q] += knot_w[:-1, None] * w.goal
+            else:
+                l[-1, i, sq] += w.goal * err[-1, i]
+                Q[-1, i, idx_q, idx_q] += w.goal
+            l[-1, i, sv] += w.rest * qd[-1, i]
+            Q[-1, i, idx_v, idx_v] += w.rest
+
+        if w.pseudo_huber_delta:
+            delta = w.pseudo_huber_delta
+            root = np.sqrt(1.0 + (u / delta) ** 2)
+            r = dt * w.control * u / root
+            r_diag = dt * w.control / root ** 3
+        else:
+            r = dt * w.control * u
+            r_diag = np.full_like(u, dt * w.control)
+        r = r + dt * w.acceleration * over_a * np.sign(u)
+        r_diag = r_diag + dt * w.acceleration * (over_a > 0)
+        R = np.zeros((T, N, DOF, DOF))
+        R[..., np.arange(DOF), np.arange(DOF)] = r_diag
+        game = LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
+        return CostEvaluation(total, dist, game=game, breakdown=costs)

@@ -1,0 +1,272 @@
+"""Planning problems: the TOML/JSON schema, parsed and validated once into frozen values.
+
+Schema (see README): top level ``name`` (optional), ``dt`` (s, default 0.1), ``horizon``
+(s, default 5.0), ``[[arms]]`` with ``name``, ``base`` [x, y, z, yaw], ``start`` and ``goal``
+(6 joint angles, UR order), and ``[[obstacles]]`` of type box (center, size), sphere (center,
+radius) or cylinder (center, radius, length; axis along world z). The floor z = 0 is always an
+obstacle. Every error names the offending field.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .robot import DOF, ArmModel, load_arm_model
+
+DEFAULT_DT = 0.1
+DEFAULT_HORIZON = 5.0
+MAX_STEPS = 2000
+MAX_ARMS = 8
+MAX_OBSTACLES = 256
+MAX_BYTES = 1 << 20  # a problem file is a few hundred bytes; refuse anything absurd
+
+
+class ProblemError(ValueError):
+    """A problem that cannot be planned; the message names the field."""
+
+    def __init__(self, field_name: str, message: str):
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static obstacle in world coordinates (m)."""
+
+    type: str  # "box" | "sphere" | "cylinder"
+    center: np.ndarray
+    size: np.ndarray | None = None  # box full extents
+    radius: float | None = None  # sphere, cylinder
+    length: float | None = None  # cylinder, along world z
+
+    def bounding_radius(self) -> float:
+        if self.type == "box":
+            return float(np.linalg.norm(self.size) / 2)
+        if self.type == "sphere":
+            return float(self.radius)
+        return float(math.hypot(self.radius, self.length / 2))
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"type": self.type, "center": self.center.tolist()}
+        if self.type == "box":
+            out["size"] = self.size.tolist()
+        else:
+            out["radius"] = self.radius
+        if self.type == "cylinder":
+            out["length"] = self.length
+        return out
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One arm of the cell: its name, UR base pose [x, y, z, yaw], start and goal (rad)."""
+
+    name: str
+    base: np.ndarray
+    start: np.ndarray
+    goal: np.ndarray
+
+
+@dataclass(frozen=True)
+class Problem:
+    name: str
+    dt: float
+    horizon: float
+    arms: tuple[ArmSpec, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    robot: ArmModel = field(default_factory=load_arm_model, compare=False, repr=False)
+
+    @property
+    def steps(self) -> int:
+        """Number of control intervals T; the plan has T + 1 knots."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.arms)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "dt": self.dt, "horizon": self.horizon,
+            "arms": [{"name": a.name, "base": a.base.tolist(), "start": a.start.tolist(),
+                      "goal": a.goal.tolist()} for a in self.arms],
+            "obstacles": [o.to_dict() for o in self.obstacles],
+        }
+
+    def to_toml(self) -> str:
+        """The problem in the file format (round-trips through ``parse_problem``)."""
+        def arr(v) -> str:
+            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+        lines = [f"name = {_toml_str(self.name)}", f"dt = {self.dt!r}", f"horizon = {self.horizon!r}"]
+        for a in self.arms:
+            lines += ["", "[[arms]]", f"name = {_toml_str(a.name)}", f"base = {arr(a.base)}",
+                      f"start = {arr(a.start)}", f"goal = {arr(a.goal)}"]
+        for o in self.obstacles:
+            lines += ["", "[[obstacles]]", f'type = "{o.type}"', f"center = {arr(o.center)}"]
+            if o.type == "box":
+                lines.append(f"size = {arr(o.size)}")
+            else:
+                lines.append(f"radius = {float(o.radius)!r}")
+            if o.type == "cylinder":
+                lines.append(f"length = {float(o.length)!r}")
+        return "\n".join(lines) + "\n"
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _number(value: Any, where: str, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProblemError(where, f"must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ProblemError(where, "must be finite (got NaN or infinity)")
+    if positive and value <= 0:
+        raise ProblemError(where, f"must be positive, got {value}")
+    return value
+
+
+def _vector(value: Any, n: int, where: str) -> np.ndarray:
+    if not isinstance(value, (list, tuple)):
+        raise ProblemError(where, f"must be a list of {n} numbers")
+    if len(value) != n:
+        raise ProblemError(where, f"must have {n} numbers, got {len(value)}")
+    return np.array([_number(v, f"{where}[{i}]") for i, v in enumerate(value)], dtype=float)
+
+
+def _check_keys(table: dict, allowed: set[str], required: set[str], where: str) -> None:
+    if not isinstance(table, dict):
+        raise ProblemError(where, "must be a table")
+    for key in table:
+        if key not in allowed:
+            raise ProblemError(f"{where}.{key}" if where else key,
+                               f"unknown field (allowed: {', '.join(sorted(allowed))})")
+    for key in sorted(required):
+        if key not in table:
+            raise ProblemError(f"{where}.{key}" if where else key, "missing required field")
+
+
+def _parse_obstacle(raw: Any, where: str) -> Obstacle:
+    if not isinstance(raw, dict):
+        raise ProblemError(where, "must be a table")
+    kind = raw.get("type")
+    shapes = {"box": ({"size"}, set()), "sphere": ({"radius"}, set()),
+              "cylinder": ({"radius", "length"}, set())}
+    if kind not in shapes:
+        raise ProblemError(f"{where}.type", f"must be one of box, sphere, cylinder (got {kind!r})")
+    required = {"type", "center"} | shapes[kind][0]
+    _check_keys(raw, required, required, where)
+    center = _vector(raw["center"], 3, f"{where}.center")
+    if kind == "box":
+        size = _vector(raw["size"], 3, f"{where}.size")
+        if np.any(size <= 0):
+            raise ProblemError(f"{where}.size", "extents must be positive")
+        return Obstacle("box", center, size=size)
+    radius = _number(raw["radius"], f"{where}.radius", positive=True)
+    if kind == "sphere":
+        return Obstacle("sphere", center, radius=radius)
+    length = _number(raw["length"], f"{where}.length", positive=True)
+    return Obstacle("cylinder", center, radius=radius, length=length)
+
+
+def parse_problem(data: dict[str, Any], default_name: str = "problem",
+                  robot: ArmModel | None = None) -> Problem:
+    """Validate a decoded problem (from TOML or JSON) into a ``Problem``.
+
+    Checks structure, types, finiteness, lengths, limits and names; collisions of the start
+    and goal states are checked by ``planner.collision.check_problem_states`` (``load_problem``
+    does both).
+    """
+    robot = robot or load_arm_model()
+    _check_keys(data, {"name", "dt", "horizon", "arms", "obstacles"}, {"arms"}, "")
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name.strip():
+        raise ProblemError("name", "must be a non-empty string")
+    dt = _number(data.get("dt", DEFAULT_DT), "dt", positive=True)
+    horizon = _number(data.get("horizon", DEFAULT_HORIZON), "horizon", positive=True)
+    steps = horizon / dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+        raise ProblemError("horizon", f"must be a whole number of dt steps (horizon/dt = {steps:g})")
+    if round(steps) > MAX_STEPS:
+        raise ProblemError("horizon", f"at most {MAX_STEPS} steps of dt (got {round(steps)})")
+    raw_arms = data["arms"]
+    if not isinstance(raw_arms, list) or not raw_arms:
+        raise ProblemError("arms", "must be a non-empty list of [[arms]] tables")
+    if len(raw_arms) > MAX_ARMS:
+        raise ProblemError("arms", f"at most {MAX_ARMS} arms (got {len(raw_arms)})")
+    limits = robot.limits
+    arms = []
+    seen: set[str] = set()
+    for i, raw in enumerate(raw_arms):
+        where = f"arms[{i}]"
+        keys = {"name", "base", "start", "goal"}
+        _check_keys(raw, keys, keys, where)
+        arm_name = raw["name"]
+        if not isinstance(arm_name, str) or not arm_name.strip() or "/" in arm_name:
+            raise ProblemError(f"{where}.name", "must be a non-empty string without '/'")
+        if arm_name in seen:
+            raise ProblemError(f"{where}.name", f"duplicate arm name {arm_name!r}")
+        seen.add(arm_name)
+        base = _vector(raw["base"], 4, f"{where}.base")
+        states = {}
+        for key in ("start", "goal"):
+            q = _vector(raw[key], DOF, f"{where}.{key}")
+            for j in range(DOF):
+                if not limits.position_lower[j] <= q[j] <= limits.position_upper[j]:
+                    raise ProblemError(
+                        f"{where}.{key}[{j}]",
+                        f"{robot.joint_names[j]} = {q[j]:.4f} rad is outside the limits "
+                        f"[{limits.position_lower[j]:.4f}, {limits.position_upper[j]:.4f}]")
+            states[key] = q
+        arms.append(ArmSpec(arm_name, base, states["start"], states["goal"]))
+    raw_obstacles = data.get("obstacles", [])
+    if not isinstance(raw_obstacles, list):
+        raise ProblemError("obstacles", "must be a list of [[obstacles]] tables")
+    if len(raw_obstacles) > MAX_OBSTACLES:
+        raise ProblemError("obstacles", f"at most {MAX_OBSTACLES} obstacles")
+    obstacles = tuple(_parse_obstacle(o, f"obstacles[{i}]") for i, o in enumerate(raw_obstacles))
+    return Problem(name=name, dt=dt, horizon=horizon, arms=tuple(arms), obstacles=obstacles,
+                   robot=robot)
+
+
+def read_problem_file(path: str | Path) -> dict[str, Any]:
+    """Decode a problem file (.toml or .json) without validating it."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ProblemError(str(path), f"cannot read: {exc.strerror}") from exc
+    if len(raw) > MAX_BYTES:
+        raise ProblemError(str(path), f"file larger than {MAX_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProblemError(str(path), "not UTF-8 text") from exc
+    try:
+        if path.suffix.lower() == ".json":
+            import json
+            data = json.loads(text)
+        else:
+            data = tomllib.loads(text)
+    except ValueError as exc:  # tomllib.TOMLDecodeError and json.JSONDecodeError
+        raise ProblemError(str(path), f"syntax error: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ProblemError(str(path), "top level must be a table")
+    return data
+
+
+def load_problem(path: str | Path, robot: ArmModel | None = None) -> Problem:
+    """Read, parse and fully validate (including collisions) a problem file."""
+    from .collision import check_problem_states
+
+    path = Path(path)
+    problem = parse_problem(read_problem_file(path), default_name=path.stem, robot=robot)
+    check_problem_states(problem)
+    return problem

@@ -1,0 +1,204 @@
+"""The UR5e model: kinematics, capsule collision geometry and limits, all from configs/robots.
+
+One source of truth: ``configs/robots/ur5e.urdf`` (generated from UR's DH table by
+``tools/gen_ur5e_urdf.py``) gives pinocchio the kinematic tree and gives the capsules;
+``configs/robots/ur5e_collision.toml`` lists the capsule pairs excluded from self-collision
+(like an SRDF's disable_collisions); ``configs/limits/ur5e.toml`` gives the limits.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+DEFAULT_URDF = CONFIG_DIR / "robots" / "ur5e.urdf"
+DEFAULT_COLLISION = CONFIG_DIR / "robots" / "ur5e_collision.toml"
+DEFAULT_LIMITS = CONFIG_DIR / "limits" / "ur5e.toml"
+
+UR_JOINT_NAMES = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
+DOF = 6
+
+
+@dataclass(frozen=True)
+class ArmLimits:
+    """Per-joint limits in UR order (rad, rad/s, rad/s^2, rad/s^3)."""
+
+    position_lower: np.ndarray
+    position_upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+    @classmethod
+    def from_toml(cls, path: Path = DEFAULT_LIMITS) -> "ArmLimits":
+        data = tomllib.loads(Path(path).read_text())
+        fields = {}
+        for key in ("position_lower", "position_upper", "velocity", "acceleration", "jerk"):
+            value = np.asarray(data[key], dtype=float)
+            if value.shape != (DOF,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"{path}: '{key}' must be {DOF} finite numbers")
+            fields[key] = value
+        limits = cls(**fields)
+        if np.any(limits.position_lower >= limits.position_upper):
+            raise ValueError(f"{path}: position_lower must be below position_upper")
+        for key in ("velocity", "acceleration", "jerk"):
+            if np.any(fields[key] <= 0):
+                raise ValueError(f"{path}: '{key}' must be positive")
+        return limits
+
+
+@dataclass(frozen=True)
+class CapsuleSpec:
+    """A capsule fixed to one link: the segment p0-p1 (link frame, m) swept by a radius."""
+
+    name: str
+    link: str
+    joint: int  # index of the joint that moves the link, 1..6; 0 for the base (never moves)
+    p0: np.ndarray
+    p1: np.ndarray
+    radius: float
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.p1 - self.p0))
+
+    @property
+    def local_frame(self) -> np.ndarray:
+        """4x4 pose of the capsule's own frame (centre, z along the axis) in the link frame."""
+        axis = self.p1 - self.p0
+        z = axis / np.linalg.norm(axis)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        frame = np.eye(4)
+        frame[:3, :3] = np.column_stack([x, y, z])
+        frame[:3, 3] = (self.p0 + self.p1) / 2
+        return frame
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """Everything the planner needs to know about one arm type."""
+
+    name: str
+    urdf_path: Path
+    joint_names: tuple[str, ...]
+    pin_model: pin.Model  # kinematic tree only (capsules live in ``capsules``)
+    joint_placements: np.ndarray  # (6, 4, 4): parent frame -> joint frame, before rotation
+    flange_placement: np.ndarray  # (4, 4): wrist_3 link frame -> tool flange
+    capsules: tuple[CapsuleSpec, ...]
+    self_pairs: np.ndarray  # (K, 2) capsule indices checked for self-collision
+    limits: ArmLimits
+
+    @property
+    def base_capsules(self) -> np.ndarray:
+        return np.array([i for i, c in enumerate(self.capsules) if c.joint == 0], dtype=int)
+
+    @property
+    def moving_capsules(self) -> np.ndarray:
+        return np.array([i for i, c in enumerate(self.capsules) if c.joint > 0], dtype=int)
+
+
+def _vec(text: str | None, n: int = 3) -> np.ndarray:
+    values = np.array([float(v) for v in (text or " ".join(["0"] * n)).split()], dtype=float)
+    if values.shape != (n,):
+        raise ValueError(f"expected {n} numbers, got {text!r}")
+    return values
+
+
+def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
+    return pin.rpy.rpyToMatrix(float(rpy[0]), float(rpy[1]), float(rpy[2]))
+
+
+def parse_capsules(urdf_text: str, link_to_joint: dict[str, int]) -> tuple[CapsuleSpec, ...]:
+    """Read ``<collision><geometry><capsule/>`` elements (pinocchio drops them)."""
+    root = ET.fromstring(urdf_text)
+    capsules = []
+    for link in root.findall("link"):
+        link_name = link.get("name")
+        for coll in link.findall("collision"):
+            geom = coll.find("geometry/capsule")
+            if geom is None:
+                continue
+            origin = coll.find("origin")
+            xyz = _vec(origin.get("xyz") if origin is not None else None)
+            rot = _rpy_matrix(_vec(origin.get("rpy") if origin is not None else None))
+            radius, length = float(geom.get("radius")), float(geom.get("length"))
+            half = rot[:, 2] * length / 2
+            capsules.append(CapsuleSpec(
+                name=coll.get("name") or f"{link_name}_{len(capsules)}",
+                link=link_name, joint=link_to_joint[link_name],
+                p0=xyz - half, p1=xyz + half, radius=radius))
+    return tuple(capsules)
+
+
+def _strip_geometry(urdf_text: str) -> str:
+    # urdfdom cannot parse <capsule> and prints an error per element; the kinematic model does
+    # not need geometry, so hand pinocchio the tree without it.
+    return re.sub(r"<(visual|collision)\b.*?</\1>", "", urdf_text, flags=re.S)
+
+
+@lru_cache(maxsize=None)
+def load_arm_model(urdf: Path = DEFAULT_URDF, collision: Path = DEFAULT_COLLISION,
+                   limits: Path = DEFAULT_LIMITS) -> ArmModel:
+    """Load (once per set of paths) the arm model used everywhere in ilqarm."""
+    text = Path(urdf).read_text()
+    model = pin.buildModelFromXML(_strip_geometry(text))
+    names = tuple(model.names[i] for i in range(1, model.njoints))
+    if names != UR_JOINT_NAMES:
+        raise ValueError(f"{urdf}: joints {names} are not UR's {UR_JOINT_NAMES}")
+    placements = np.array([model.jointPlacements[i].homogeneous for i in range(1, model.njoints)])
+    link_to_joint = {}
+    for frame in model.frames:
+        if frame.type == pin.FrameType.BODY:
+            link_to_joint[frame.name] = int(frame.parentJoint)
+    flange_id = model.getFrameId("flange")
+    flange = model.frames[flange_id].placement.homogeneous
+    capsules = parse_capsules(text, link_to_joint)
+    if not capsules:
+        raise ValueError(f"{urdf}: no capsule collision geometry")
+    by_name = {c.name: i for i, c in enumerate(capsules)}
+    disabled = tomllib.loads(Path(collision).read_text()).get("disabled_pairs", [])
+    disabled_set = set()
+    for entry in disabled:
+        a, b = entry["a"], entry["b"]
+        if a not in by_name or b not in by_name:
+            raise ValueError(f"{collision}: unknown capsule in disabled pair {a!r}-{b!r}")
+        disabled_set.add(frozenset((by_name[a], by_name[b])))
+    pairs = []
+    for i in range(len(capsules)):
+        for j in range(i + 1, len(capsules)):
+            ji, jj = capsules[i].joint, capsules[j].joint
+            if abs(ji - jj) <= 1:  # same or adjacent link: always touching at the joint
+                continue
+            if frozenset((i, j)) in disabled_set:
+                continue
+            pairs.append((i, j))
+    return ArmModel(
+        name=model.name or "ur5e", urdf_path=Path(urdf), joint_names=names, pin_model=model,
+        joint_placements=placements, flange_placement=flange, capsules=capsules,
+        self_pairs=np.array(pairs, dtype=int).reshape(-1, 2),
+        limits=ArmLimits.from_toml(limits))
+
+
+def base_transform(base: np.ndarray) -> np.ndarray:
+    """4x4 world pose of an arm's UR base frame from [x, y, z, yaw]."""
+    x, y, z, yaw = (float(v) for v in base)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
