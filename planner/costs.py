@@ -35,15 +35,16 @@ from .robot import DOF
 @dataclass(frozen=True)
 class CostWeights:
     safety_margin: float = 0.05  # d_s (m)
+    collision_substeps: int = 2  # collision samples per step (knot + midpoint): no tunnelling
     self_collision: float = 2.0e4  # w_s; 0 disables the term (paper's ablation)
     inter_arm: float = 2.0e4  # w_t
     environment: float = 2.0e4  # w_e
     control: float = 1.0  # lambda_c
     pseudo_huber_delta: float | None = None  # None: quadratic control cost
     goal: float = 2.0e3  # beta (terminal) or running goal weight
-    rest: float = 2.0e2  # beta_v: terminal velocity
+    rest: float = 2.0e3  # beta_v: terminal velocity
     running_goal: bool = False
-    velocity: float = 1.0e3
+    velocity: float = 1.0e4
     velocity_fraction: float = 0.9  # penalize |qd| above this fraction of the limit
     position: float = 1.0e3
     position_margin: float = 0.05  # rad inside the position limits
@@ -77,68 +78,91 @@ class GameCost:
         self.q_lo = lim.position_lower + weights.position_margin
         self.q_hi = lim.position_upper - weights.position_margin
         self.collision_scale = 1.0  # raised by the solver when a converged plan still collides
+        self.substeps = max(1, int(weights.collision_substeps))
+        self.terminal_scale = 1.0  # raised by the solver when a converged plan misses the goal
 
     def evaluate(self, X: np.ndarray, U: np.ndarray, derivatives: bool = True) -> CostEvaluation:
         w, dt, N = self.w, self.dt, self.n
         T = U.shape[0]
         q, qd = split_state(X, N)  # (T+1, N, 6)
         u = U.reshape(T, N, DOF)
-        dist = self.cell.evaluate(q, gradients=derivatives)
+        ds = w.safety_margin
+        S = self.substeps
+        # Collision samples: S per interval at sigma = 0, 1/S, ... (constant acceleration), plus
+        # the final knot. Sample j belongs to knot t = j // S and sits sigma * dt after it.
+        tau = (np.arange(S) / S) * dt
+        q_samples = (q[:-1, None] + qd[:-1, None] * tau[:, None, None]
+                     + 0.5 * u[:, None] * (tau ** 2)[:, None, None]).reshape(T * S, N, DOF)
+        q_samples = np.concatenate([q_samples, q[-1:]])
+        sample_knot = np.minimum(np.arange(T * S + 1) // S, T)
+        sample_tau = np.concatenate([np.tile(tau, T), [0.0]])
+        sample_w = np.full(T * S + 1, dt / S)  # collision penalties integrate over time
+        dist = self.cell.evaluate(q_samples, gradients=derivatives, active_below=ds)
         n = 2 * DOF * N
         costs = {}
         if derivatives:
             Q = np.zeros((T + 1, N, n, n))
             l = np.zeros((T + 1, N, n))
-        knot_w = np.full(T + 1, dt)  # collision and limit penalties at every knot, times dt
-        ds = w.safety_margin
+            # Views on the arm blocks: [knot, player, arm, 12] and [knot, player, arm, 12, arm2, 12]
+            l_arm = l.reshape(T + 1, N, N, 2 * DOF)
+            Q_arm = Q.reshape(T + 1, N, N, 2 * DOF, N, 2 * DOF)
+        knot_w = np.full(T + 1, dt)  # limit penalties at every knot, times dt
         scale = self.collision_scale
 
-        def own_block(weight: float, d: np.ndarray, g: np.ndarray | None, name: str) -> None:
-            """Pairs that only involve arm i's joints: d (M, N, K), g (M, N, K, 6)."""
-            if d.shape[-1] == 0 or weight == 0:
+        def lift(g: np.ndarray, sample: np.ndarray) -> np.ndarray:
+            """Gradient w.r.t. q at a sample -> w.r.t. the arm's [q, qd] at the sample's knot.
+
+            q(sample) = q_t + tau qd_t + tau^2/2 u_t; the control's share is left out (it
+            would need state-control cross terms and is O(dt^2)).
+            """
+            return np.concatenate([g, g * sample_tau[sample][:, None]], axis=1)
+
+        def own_block(weight: float, group, name: str) -> None:
+            """Pairs that only involve arm i's joints: d (samples, N, K)."""
+            if group.d.shape[-1] == 0 or weight == 0:
                 costs[name] = np.zeros(N)
                 return
-            a = _hinge(d, ds)
-            ww = weight * scale * knot_w[:, None, None]
-            costs[name] = 0.5 * np.einsum("m,mnk->n", knot_w, weight * scale * a * a)
-            if derivatives:
-                grad = np.einsum("mnk,mnkj->mnj", -ww * a, g)
-                hess = np.einsum("mnk,mnki,mnkj->mnij", ww * (a > 0), g, g)
-                for i in range(N):
-                    s = slice(2 * DOF * i, 2 * DOF * i + DOF)
-                    l[:, i, s] += grad[:, i]
-                    Q[:, i, s, s] += hess[:, i]
+            a = _hinge(group.d, ds)
+            costs[name] = 0.5 * weight * scale * np.einsum("m,mnk->n", sample_w, a * a)
+            if derivatives and len(group.active[0]):
+                j, arm, _ = group.active
+                t = sample_knot[j]
+                ww = weight * scale * sample_w[j]
+                g = lift(group.active_grad, j)
+                np.add.at(l_arm, (t, arm, arm), (-ww * a[group.active])[:, None] * g)
+                np.add.at(Q_arm, (t, arm, arm, slice(None), arm, slice(None)),
+                          ww[:, None, None] * g[:, :, None] * g[:, None, :])
 
-        own_block(w.self_collision, dist.self_.d, dist.self_.grad, "self")
-        own_block(w.environment, dist.env.d, dist.env.grad, "environment")
+        own_block(w.self_collision, dist.self_, "self")
+        own_block(w.environment, dist.env, "environment")
 
         # Inter-arm pairs: both arms' players pay, and each player's Hessian couples both arms.
         inter_cost = np.zeros(N)
-        if len(self.cell.arm_pairs) and w.inter_arm > 0:
-            a = _hinge(dist.inter.d, ds)  # (M, P, K)
-            per_pair = 0.5 * np.einsum("m,mpk->p", knot_w, w.inter_arm * scale * a * a)
-            if derivatives:
-                ww = w.inter_arm * scale * knot_w[:, None, None]
-                ga, gb = dist.inter.grad, dist.inter.grad_b
-                act = ww * (a > 0)
-                la = np.einsum("mpk,mpkj->mpj", -ww * a, ga)
-                lb = np.einsum("mpk,mpkj->mpj", -ww * a, gb)
-                haa = np.einsum("mpk,mpki,mpkj->mpij", act, ga, ga)
-                hab = np.einsum("mpk,mpki,mpkj->mpij", act, ga, gb)
-                hbb = np.einsum("mpk,mpki,mpkj->mpij", act, gb, gb)
-            for p, (ia, ib) in enumerate(self.cell.arm_pairs):
-                inter_cost[ia] += per_pair[p]
-                inter_cost[ib] += per_pair[p]
-                if derivatives:
-                    sa = slice(2 * DOF * ia, 2 * DOF * ia + DOF)
-                    sb = slice(2 * DOF * ib, 2 * DOF * ib + DOF)
-                    for player in (ia, ib):
-                        l[:, player, sa] += la[:, p]
-                        l[:, player, sb] += lb[:, p]
-                        Q[:, player, sa, sa] += haa[:, p]
-                        Q[:, player, sa, sb] += hab[:, p]
-                        Q[:, player, sb, sa] += np.swapaxes(hab[:, p], 1, 2)
-                        Q[:, player, sb, sb] += hbb[:, p]
+        pairs = self.cell.arm_pairs
+        if len(pairs) and w.inter_arm > 0:
+            a = _hinge(dist.inter.d, ds)  # (samples, P, K)
+            per_pair = 0.5 * w.inter_arm * scale * np.einsum("m,mpk->p", sample_w, a * a)
+            np.add.at(inter_cost, pairs[:, 0], per_pair)
+            np.add.at(inter_cost, pairs[:, 1], per_pair)
+            if derivatives and len(dist.inter.active[0]):
+                j, pp, _ = dist.inter.active
+                t = sample_knot[j]
+                ww = w.inter_arm * scale * sample_w[j]
+                ga, gb = lift(dist.inter.active_grad, j), lift(dist.inter.active_grad_b, j)
+                coef = (-ww * a[dist.inter.active])[:, None]
+                ia, ib = pairs[pp, 0], pairs[pp, 1]
+                wg_a, wg_b = ww[:, None] * ga, ww[:, None] * gb
+                haa = wg_a[:, :, None] * ga[:, None, :]
+                hab = wg_a[:, :, None] * gb[:, None, :]
+                hbb = wg_b[:, :, None] * gb[:, None, :]
+                hba = np.swapaxes(hab, 1, 2)
+                for player in (ia, ib):
+                    np.add.at(l_arm, (t, player, ia), coef * ga)
+                    np.add.at(l_arm, (t, player, ib), coef * gb)
+                    np.add.at(Q_arm, (t, player, ia, slice(None), ia, slice(None)), haa)
+                    np.add.at(Q_arm, (t, player, ia, slice(None), ib, slice(None)), hab)
+                    np.add.at(Q_arm, (t, player, ib, slice(None), ia, slice(None)), hba)
+                    np.add.at(Q_arm, (t, player, ib, slice(None), ib, slice(None)), hbb)
         costs["inter_arm"] = inter_cost
 
         # Velocity and position limits (diagonal).
@@ -150,11 +174,12 @@ class GameCost:
 
         # Goal.
         err = q - self.goal
+        goal_w, rest_w = w.goal * self.terminal_scale, w.rest * self.terminal_scale
         if w.running_goal:
             costs["goal"] = 0.5 * w.goal * np.einsum("m,mnj->n", knot_w[:-1], err[:-1] ** 2)
         else:
-            costs["goal"] = 0.5 * w.goal * np.sum(err[-1] ** 2, axis=-1)
-        costs["rest"] = 0.5 * w.rest * np.sum(qd[-1] ** 2, axis=-1)
+            costs["goal"] = 0.5 * goal_w * np.sum(err[-1] ** 2, axis=-1)
+        costs["rest"] = 0.5 * rest_w * np.sum(qd[-1] ** 2, axis=-1)
 
         # Control.
         over_a = np.maximum(np.abs(u) - self.a_lim, 0.0)
@@ -186,10 +211,10 @@ class GameCost:
                 l[:-1, i, sq] += kw[:-1] * w.goal * err[:-1, i]
                 Q[:-1, i, idx_q, idx_q] += knot_w[:-1, None] * w.goal
             else:
-                l[-1, i, sq] += w.goal * err[-1, i]
-                Q[-1, i, idx_q, idx_q] += w.goal
-            l[-1, i, sv] += w.rest * qd[-1, i]
-            Q[-1, i, idx_v, idx_v] += w.rest
+                l[-1, i, sq] += goal_w * err[-1, i]
+                Q[-1, i, idx_q, idx_q] += goal_w
+            l[-1, i, sv] += rest_w * qd[-1, i]
+            Q[-1, i, idx_v, idx_v] += rest_w
 
         if w.pseudo_huber_delta:
             delta = w.pseudo_huber_delta

@@ -61,7 +61,7 @@ def forward_kinematics(arm: ArmModel, bases: np.ndarray, q: np.ndarray) -> Frame
 
 def transform_points(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply 4x4 ``poses`` (..., 4, 4) to ``points`` (..., 3)."""
-    return np.einsum("...ij,...j->...i", poses[..., :3, :3], points) + poses[..., :3, 3]
+    return (poses[..., :3, :3] @ points[..., None])[..., 0] + poses[..., :3, 3]
 
 
 def point_jacobian_dot(axes: np.ndarray, origins: np.ndarray, joint: np.ndarray,

@@ -40,7 +40,7 @@ class PlannerOptions:
     initialization: str = "straight"  # "straight": rest-to-rest line to the goal; "rest": stay
     collision_escalation: float = 10.0  # factor on collision weights when stuck in contact
     max_escalations: int = 3
-    validation_clearance: float = 0.005  # m
+    validation_clearance: float = 0.01  # m: capsules may not come closer (they already enclose the arm)
     validation_substeps: int = 10
     goal_tolerance: float = 0.05  # rad, every joint
     rest_tolerance: float = 0.01  # rad/s, every joint at the end
@@ -113,7 +113,7 @@ class ILQGameSolver:
         self.cost = GameCost(problem, self.cell, self.options.weights)
         self.A, self.B = system_matrices(problem.n_arms, problem.dt)
         self.validator = CellValidator(
-            problem, clearance=self.options.validation_clearance,
+            problem, self.cell, clearance=self.options.validation_clearance,
             min_substeps=self.options.validation_substeps,
             goal_tolerance=self.options.goal_tolerance, rest_tolerance=self.options.rest_tolerance)
 
@@ -175,18 +175,22 @@ class ILQGameSolver:
                     if report.valid:
                         converged, message = True, "converged"
                         break
-                if ev.distances.minimum() < o.validation_clearance or (
-                        report is not None and not report.collision_free):
-                    if escalations >= o.max_escalations:
-                        message = "converged in collision"
-                        break
+                colliding = ev.distances.minimum() < o.validation_clearance or (
+                    report is not None and not report.collision_free)
+                if escalations < o.max_escalations and (colliding or accepted is None):
+                    # Stuck: in contact, or at a point where no step lowers the cost without
+                    # meeting the goal. Raise the violated term's weight and go on.
                     escalations += 1
-                    self.cost.collision_scale *= o.collision_escalation
+                    if colliding:
+                        self.cost.collision_scale *= o.collision_escalation
+                    else:
+                        self.cost.terminal_scale *= o.collision_escalation
                     ev = self._evaluate(X, U)
                     merit = float(ev.costs.sum())
-                elif accepted is None:
-                    message = "no descent step"
+                elif accepted is None or colliding:
+                    message = "converged in collision" if colliding else "no descent step"
                     break
+                report = None
             if elapsed > o.time_limit:
                 message = "time limit reached"
                 break
