@@ -182,6 +182,7 @@ class CellCollision:
         self.static_mid = (self.static_p0 + self.static_p1) / 2
         self.static_bound = np.linalg.norm(self.static_p1 - self.static_p0, axis=-1) / 2 + self.static_r
         self._request = coal.DistanceRequest()
+        self._request.gjk_tolerance = 1e-9  # default 1e-6 leaves ~1e-3 relative gradient error
         self._result = coal.DistanceResult()
         self.env_names = (["floor"] + self.static_names
                           + [o.type for o in self.coal_obstacles])

@@ -88,11 +88,13 @@ class GameCost:
         u = U.reshape(T, N, DOF)
         ds = w.safety_margin
         S = self.substeps
-        # Collision samples: S per interval at sigma = 0, 1/S, ... (constant acceleration), plus
-        # the final knot. Sample j belongs to knot t = j // S and sits sigma * dt after it.
+        # Collision samples: S per interval at tau = 0, dt/S, ..., plus the final knot. Sample j
+        # belongs to knot t = j // S and sits tau after it, at q_t + tau qd_t: a function of the
+        # state alone (the true motion adds tau^2/2 u_t, at most ~6 mm at the wrist; the
+        # validator checks the true motion), so each player's cost stays free of other
+        # players' controls and the LQ game keeps its own-control form.
         tau = (np.arange(S) / S) * dt
-        q_samples = (q[:-1, None] + qd[:-1, None] * tau[:, None, None]
-                     + 0.5 * u[:, None] * (tau ** 2)[:, None, None]).reshape(T * S, N, DOF)
+        q_samples = (q[:-1, None] + qd[:-1, None] * tau[:, None, None]).reshape(T * S, N, DOF)
         q_samples = np.concatenate([q_samples, q[-1:]])
         sample_knot = np.minimum(np.arange(T * S + 1) // S, T)
         sample_tau = np.concatenate([np.tile(tau, T), [0.0]])
@@ -110,11 +112,7 @@ class GameCost:
         scale = self.collision_scale
 
         def lift(g: np.ndarray, sample: np.ndarray) -> np.ndarray:
-            """Gradient w.r.t. q at a sample -> w.r.t. the arm's [q, qd] at the sample's knot.
-
-            q(sample) = q_t + tau qd_t + tau^2/2 u_t; the control's share is left out (it
-            would need state-control cross terms and is O(dt^2)).
-            """
+            """Gradient w.r.t. q at a sample -> w.r.t. the arm's [q, qd] at the sample's knot."""
             return np.concatenate([g, g * sample_tau[sample][:, None]], axis=1)
 
         def own_block(weight: float, group, name: str) -> None:

@@ -65,45 +65,49 @@ def solve_lq_game(game: LQGame) -> LQStrategy:
     nm = game.B.shape[-1]
     m = nm // N
     own_only = game.R.ndim == 4
+    time_varying = game.A.ndim == 3 or game.B.ndim == 3
     P_out = np.empty((T, nm, n))
     a_out = np.empty((T, nm))
     Z = game.Q[T].copy()
-    zeta = game.l[T].copy()
+    zeta = game.l[T][..., None].copy()  # (N, n, 1): column vectors batch through matmul
     players = np.arange(N)
+    l_col = game.l[..., None]
+    if own_only:
+        R_own, r_own = game.R, game.r[..., None]
+    else:
+        R_own, r_own = game.R[:, players, players], game.r[:, players, players][..., None]
+    rhs = np.empty((nm, n + 1))
     for t in range(T - 1, -1, -1):
-        A, B = _at(game.A, t, 2), _at(game.B, t, 2)
-        Bt = B.T.reshape(N, m, n)  # B_i' for each player
+        if time_varying or t == T - 1:
+            A, B = _at(game.A, t, 2), _at(game.B, t, 2)
+            At, Bt = A.T, B.T.reshape(N, m, n)  # B_i' for each player
         BZ = Bt @ Z  # (N, m, n): B_i' Z_i
-        S = (BZ @ B).reshape(nm, nm)  # block row i: B_i' Z_i [B_1 ... B_N]
-        R_t, r_t = game.R[t], game.r[t]
-        R_own = R_t if own_only else R_t[players, players]
-        r_own = r_t if own_only else r_t[players, players]
-        for i in range(N):
-            S[i * m:(i + 1) * m, i * m:(i + 1) * m] += R_own[i]
-        rhs = np.empty((nm, n + 1))
+        S = BZ @ B  # (N, m, N*m): block row i of the stacked first-order conditions
+        S4 = S.reshape(N, m, N, m)
+        S4[players, :, players, :] += R_own[t]
         rhs[:, :n] = (BZ @ A).reshape(nm, n)
-        rhs[:, n] = (np.einsum("imn,in->im", Bt, zeta) + r_own).reshape(nm)
+        rhs[:, n:] = (Bt @ zeta + r_own[t]).reshape(nm, 1)
         try:
-            sol = np.linalg.solve(S, rhs)
+            sol = np.linalg.solve(S.reshape(nm, nm), rhs)
         except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(S, rhs, rcond=None)[0]
-        P, alpha = sol[:, :n], sol[:, n]
-        P_out[t], a_out[t] = P, alpha
+            sol = np.linalg.lstsq(S.reshape(nm, nm), rhs, rcond=None)[0]
+        P, alpha = sol[:, :n], sol[:, n:]
+        P_out[t], a_out[t] = P, alpha[:, 0]
         F = A - B @ P
-        beta = -B @ alpha
-        Pb, ab = P.reshape(N, m, n), alpha.reshape(N, m)
-        ZF = Z @ F
-        Z_beta = Z @ beta  # (N, n)
+        beta = -(B @ alpha)  # (n, 1)
+        Pb, ab = P.reshape(N, m, n), alpha.reshape(N, m, 1)
+        PbT = Pb.transpose(0, 2, 1)
         if own_only:
-            RP = R_own @ Pb  # (N, m, n)
-            cross_Z = np.einsum("imn,imk->ink", Pb, RP)
-            cross_z = np.einsum("imn,im->in", Pb, np.einsum("imk,ik->im", R_own, ab) - r_own)
+            cross_Z = PbT @ (R_own[t] @ Pb)
+            cross_z = PbT @ (R_own[t] @ ab - r_own[t])
         else:
             # sum_j P_j' R_ij P_j and sum_j P_j'(R_ij alpha_j - r_ij) for every player i
-            RP = np.einsum("ijab,jbn->ijan", R_t, Pb)
-            cross_Z = np.einsum("jam,ijan->imn", Pb, RP)
-            cross_z = np.einsum("jam,ija->im", Pb, np.einsum("ijab,jb->ija", R_t, ab) - r_t)
-        zeta = np.einsum("nk,in->ik", F, zeta + Z_beta) + game.l[t] + cross_z
-        Z = np.swapaxes(F, 0, 1)[None] @ ZF + game.Q[t] + cross_Z
-        Z = 0.5 * (Z + np.swapaxes(Z, 1, 2))
-    return LQStrategy(P_out, a_out, Z, zeta)
+            R_t = game.R[t]
+            cross_Z = np.einsum("jam,ijan->imn", Pb, np.einsum("ijab,jbn->ijan", R_t, Pb))
+            cross_z = np.einsum("jam,ija->im", Pb,
+                                np.einsum("ijab,jb->ija", R_t, ab[..., 0]) - game.r[t])[..., None]
+        Ft = F.T
+        zeta = Ft @ (zeta + Z @ beta) + l_col[t] + cross_z
+        Z = Ft @ (Z @ F) + game.Q[t] + cross_Z
+        Z = 0.5 * (Z + Z.transpose(0, 2, 1))
+    return LQStrategy(P_out, a_out, Z, zeta[..., 0])

@@ -9,6 +9,7 @@ obstacle. Every error names the offending field.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -119,7 +120,8 @@ class Problem:
 
 
 def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    # JSON string escapes (\\, \", \n, \uXXXX for control characters) are valid TOML.
+    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")  # TOML forbids raw DEL
 
 
 def _number(value: Any, where: str, positive: bool = False) -> float:
@@ -251,7 +253,6 @@ def read_problem_file(path: str | Path) -> dict[str, Any]:
         raise ProblemError(str(path), "not UTF-8 text") from exc
     try:
         if path.suffix.lower() == ".json":
-            import json
             data = json.loads(text)
         else:
             data = tomllib.loads(text)

@@ -80,19 +80,33 @@ class CellValidator:
                 reach += steps[j]
 
     # ---------------------------------------------------------------------------------------
-    def _capsule_motion(self, q: np.ndarray, path: np.ndarray) -> np.ndarray:
-        """Bound (T, N, C) on how far each capsule's axis moves during each step."""
+    def _joint_motion(self, q: np.ndarray, path: np.ndarray) -> np.ndarray:
+        """Bound (T, N, C, 6) on how far each joint's motion moves each capsule's axis per step.
+
+        Joint j contributes its path length times its lever: the distance from its axis to the
+        capsule's axis ends at the step's first knot, plus what the downstream joints' motion
+        during the step can add to that distance.
+        """
         cell = self.cell
         frames = cell.frames(q[:-1])
         poses = frames.poses[:, :, cell.joint]
         ends = np.stack([transform_points(poses, cell.p0), transform_points(poses, cell.p1)])
-        origins = frames.origins  # (T, N, 6, 3)
-        lever = np.linalg.norm(ends[:, :, :, :, None, :] - origins[None, :, :, None], axis=-1).max(0)
+        lever_vec = ends[:, :, :, :, None, :] - frames.origins[None, :, :, None]  # (2,T,N,C,6,3)
+        lever = np.linalg.norm(np.cross(lever_vec, frames.axes[None, :, :, None]), axis=-1).max(0)
         moving = np.arange(1, DOF + 1)[None, :] <= cell.joint[:, None]  # (C, 6)
-        # slack for joint j: sum over downstream joints k > j of path_k * reach_k
-        downstream = np.einsum("tnk,ck->tnc", path, self.chain_reach)
-        per_joint = path[:, :, None, :] * (lever + downstream[..., None]) * moving
-        return per_joint.sum(-1)
+        # downstream slack for joint j: sum over joints k > j of path_k * chain reach_k
+        reach = path[:, :, None, :] * self.chain_reach  # (T, N, C, 6)
+        slack = np.cumsum(reach[..., ::-1], axis=-1)[..., ::-1] - reach
+        return path[:, :, None, :] * (lever + slack) * moving
+
+    @staticmethod
+    def _path_lengths(qd: np.ndarray, qdd: np.ndarray, dt: float) -> np.ndarray:
+        """Exact joint path length of each step (T, N, 6) under constant acceleration."""
+        v0, v1 = qd[:-1], qd[1:]
+        straight = np.abs(v0 + v1) * dt / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            turning = (v0 * v0 + v1 * v1) / (2 * np.abs(qdd))
+        return np.where(v0 * v1 < 0, turning, straight)
 
     def validate(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> ValidationReport:
         """q, qd: (T+1, N, 6) knots; qdd: (T, N, 6) constant accelerations between them."""
@@ -139,12 +153,16 @@ class CellValidator:
         # are not proven clear. Pairs whose bounding spheres are far apart keep that gap, a
         # lower bound, which is all the screen needs.
         dist = cell.evaluate(q, gradients=False, exact_below=self.screen_distance)
-        move = self._capsule_motion(q, np.maximum(np.abs(qd[:-1]), np.abs(qd[1:])) * dt)
+        contrib = self._joint_motion(q, self._path_lengths(qd, qdd, dt))  # (T, N, C, 6)
+        move = contrib.sum(-1)
         # env entry k is (moving capsule k // n_other, static thing k % n_other)
         env_move = np.repeat(move[:, :, cell.moving], len(cell.env_others), axis=-1)
+        # A self pair only moves apart or together through the joints between its links.
         a_idx, b_idx = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
-        groups = [("self", dist.self_.d, move[:, :, a_idx] + move[:, :, b_idx]),
-                  ("env", dist.env.d, env_move)]
+        cols = np.arange(DOF)[None, :]
+        between = (cols >= cell.joint[a_idx][:, None]) & (cols < cell.joint[b_idx][:, None])
+        self_move = np.einsum("tnkj,kj->tnk", contrib[:, :, b_idx], between.astype(float))
+        groups = [("self", dist.self_.d, self_move), ("env", dist.env.d, env_move)]
         if len(cell.arm_pairs):
             ia, ib = cell.arm_pairs[:, 0], cell.arm_pairs[:, 1]
             ca, cb = cell.inter_caps[:, 0], cell.inter_caps[:, 1]

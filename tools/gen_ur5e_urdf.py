@@ -86,7 +86,7 @@ def _rpy_z_to(direction: np.ndarray) -> tuple[float, float, float]:
 
 
 def _f(x: float) -> str:
-    return f"{x:.6g}"
+    return repr(float(x))  # full precision: the URDF must reproduce UR's DH model exactly
 
 
 def _inertia_xml(mass: float, capsules: list) -> str:

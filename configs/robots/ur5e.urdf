@@ -4,122 +4,122 @@
   <material name="ur_grey"><color rgba="0.7 0.72 0.75 1"/></material>
   <link name="base_link">
     <inertial>
-      <origin xyz="0 0 0.07" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07" rpy="0 0 0"/>
       <mass value="4.0"/>
-      <inertia ixx="0.0149333" ixy="0" ixz="0" iyy="0.0149333" iyz="0" izz="0.0128"/>
+      <inertia ixx="0.014933333333333333" ixy="0" ixz="0" iyy="0.014933333333333333" iyz="0" izz="0.0128"/>
     </inertial>
     <visual name="base">
-      <origin xyz="0 0 0.07" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.08" length="0.08"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="base">
-      <origin xyz="0 0 0.07" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.08" length="0.08"/></geometry>
     </collision>
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="0 -0.0275 0.1625" rpy="0 0 0"/>
+      <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.0186405" ixy="0" ixz="0" iyy="0.0186405" iyz="0" izz="0.0169715"/>
+      <inertia ixx="0.01864045625" ixy="0" ixz="0" iyy="0.01864045625" iyz="0" izz="0.0169715125"/>
     </inertial>
     <visual name="shoulder">
-      <origin xyz="0 -0.0275 0.1625" rpy="0 1.5708 -1.5708"/>
+      <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
       <geometry><capsule radius="0.095" length="0.085"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="shoulder">
-      <origin xyz="0 -0.0275 0.1625" rpy="0 1.5708 -1.5708"/>
+      <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
       <geometry><capsule radius="0.095" length="0.085"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.2125 0 0.14" rpy="0 0 0"/>
+      <origin xyz="-0.2125 0.0 0.14" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.189212" ixy="0" ixz="0" iyy="0.189212" iyz="0" izz="0.0291095"/>
+      <inertia ixx="0.1892119125" ixy="0" ixz="0" iyy="0.1892119125" iyz="0" izz="0.029109525000000004"/>
     </inertial>
     <visual name="upper_arm">
-      <origin xyz="-0.2125 0 0.14" rpy="0 1.5708 3.14159"/>
+      <origin xyz="-0.2125 0.0 0.14" rpy="0.0 1.5707963267948966 3.141592653589793"/>
       <geometry><capsule radius="0.085" length="0.425"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="upper_arm">
-      <origin xyz="-0.2125 0 0.14" rpy="0 1.5708 3.14159"/>
+      <origin xyz="-0.2125 0.0 0.14" rpy="0.0 1.5707963267948966 3.141592653589793"/>
       <geometry><capsule radius="0.085" length="0.425"/></geometry>
     </collision>
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.11055 0 0.012" rpy="0 0 0"/>
+      <origin xyz="-0.11055 0.0 0.012" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.0484424" ixy="0" ixz="0" iyy="0.0484424" iyz="0" izz="0.0102812"/>
+      <inertia ixx="0.048442414642455606" ixy="0" ixz="0" iyy="0.048442414642455606" iyz="0" izz="0.010281175000000002"/>
     </inertial>
     <visual name="elbow">
-      <origin xyz="0 0 0.02" rpy="0 0 0"/>
-      <geometry><capsule radius="0.085" length="0.05"/></geometry>
+      <origin xyz="0.0 0.0 0.02" rpy="0.0 0.0 0.0"/>
+      <geometry><capsule radius="0.085" length="0.049999999999999996"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="elbow">
-      <origin xyz="0 0 0.02" rpy="0 0 0"/>
-      <geometry><capsule radius="0.085" length="0.05"/></geometry>
+      <origin xyz="0.0 0.0 0.02" rpy="0.0 0.0 0.0"/>
+      <geometry><capsule radius="0.085" length="0.049999999999999996"/></geometry>
     </collision>
     <visual name="forearm">
-      <origin xyz="-0.2211 0 0.004" rpy="0 1.59417 3.14159"/>
-      <geometry><capsule radius="0.072" length="0.342293"/></geometry>
+      <origin xyz="-0.2211 0.0 0.004" rpy="0.0 1.5941702106184301 3.141592653589793"/>
+      <geometry><capsule radius="0.072" length="0.34229349979221046"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="forearm">
-      <origin xyz="-0.2211 0 0.004" rpy="0 1.59417 3.14159"/>
-      <geometry><capsule radius="0.072" length="0.342293"/></geometry>
+      <origin xyz="-0.2211 0.0 0.004" rpy="0.0 1.5941702106184301 3.141592653589793"/>
+      <geometry><capsule radius="0.072" length="0.34229349979221046"/></geometry>
     </collision>
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="0 0 0.1" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.1" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.00400725" ixy="0" ixz="0" iyy="0.00400725" iyz="0" izz="0.00385313"/>
+      <inertia ixx="0.00400725" ixy="0" ixz="0" iyy="0.00400725" iyz="0" izz="0.003853125"/>
     </inertial>
     <visual name="wrist_1">
-      <origin xyz="0 0 0.1" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.1" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.075" length="0.06"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="wrist_1">
-      <origin xyz="0 0 0.1" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.1" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.075" length="0.06"/></geometry>
     </collision>
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="0 0 0.07735" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07735" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.00360829" ixy="0" ixz="0" iyy="0.00360829" iyz="0" izz="0.0039546"/>
+      <inertia ixx="0.00360828975" ixy="0" ixz="0" iyy="0.00360828975" iyz="0" izz="0.0039546"/>
     </inertial>
     <visual name="wrist_2">
-      <origin xyz="0 0 0.07735" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07735" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.078" length="0.0447"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="wrist_2">
-      <origin xyz="0 0 0.07735" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.07735" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.078" length="0.0447"/></geometry>
     </collision>
   </link>
   <link name="wrist_3_link">
     <inertial>
-      <origin xyz="0 0 0.0675" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.0675" rpy="0 0 0"/>
       <mass value="0.365"/>
-      <inertia ixx="0.000502635" ixy="0" ixz="0" iyy="0.000502635" iyz="0" izz="0.00045625"/>
+      <inertia ixx="0.0005026354166666667" ixy="0" ixz="0" iyy="0.0005026354166666667" iyz="0" izz="0.00045625"/>
     </inertial>
     <visual name="wrist_3">
-      <origin xyz="0 0 0.0675" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.0675" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.05" length="0.045"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="wrist_3">
-      <origin xyz="0 0 0.0675" rpy="0 0 0"/>
+      <origin xyz="0.0 0.0 0.0675" rpy="0.0 0.0 0.0"/>
       <geometry><capsule radius="0.05" length="0.045"/></geometry>
     </collision>
   </link>
@@ -127,48 +127,48 @@
   <joint name="shoulder_pan_joint" type="revolute">
     <parent link="base_link"/>
     <child link="shoulder_link"/>
-    <origin xyz="0 0 0" rpy="0 0 0"/>
+    <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28319" upper="6.28319" effort="150.0" velocity="3.14159"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="150.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="shoulder_lift_joint" type="revolute">
     <parent link="shoulder_link"/>
     <child link="upper_arm_link"/>
-    <origin xyz="0 0 0.1625" rpy="1.5708 0 0"/>
+    <origin xyz="0.0 0.0 0.1625" rpy="1.5707963267948966 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28319" upper="6.28319" effort="150.0" velocity="3.14159"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="150.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="elbow_joint" type="revolute">
     <parent link="upper_arm_link"/>
     <child link="forearm_link"/>
-    <origin xyz="-0.425 0 0" rpy="0 0 0"/>
+    <origin xyz="-0.425 0.0 0.0" rpy="0.0 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-3.14159" upper="3.14159" effort="150.0" velocity="3.14159"/>
+    <limit lower="-3.141592653589793" upper="3.141592653589793" effort="150.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="wrist_1_joint" type="revolute">
     <parent link="forearm_link"/>
     <child link="wrist_1_link"/>
-    <origin xyz="-0.3922 0 0" rpy="0 0 0"/>
+    <origin xyz="-0.3922 0.0 0.0" rpy="0.0 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28319" upper="6.28319" effort="28.0" velocity="3.14159"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="wrist_2_joint" type="revolute">
     <parent link="wrist_1_link"/>
     <child link="wrist_2_link"/>
-    <origin xyz="0 0 0.1333" rpy="1.5708 0 0"/>
+    <origin xyz="0.0 0.0 0.1333" rpy="1.5707963267948966 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28319" upper="6.28319" effort="28.0" velocity="3.14159"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="wrist_3_joint" type="revolute">
     <parent link="wrist_2_link"/>
     <child link="wrist_3_link"/>
-    <origin xyz="0 0 0.0997" rpy="-1.5708 0 0"/>
+    <origin xyz="0.0 0.0 0.0997" rpy="-1.5707963267948966 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28319" upper="6.28319" effort="28.0" velocity="3.14159"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28.0" velocity="3.141592653589793"/>
   </joint>
   <joint name="flange_joint" type="fixed">
     <parent link="wrist_3_link"/>
     <child link="flange"/>
-    <origin xyz="0 0 0.0996" rpy="0 0 0"/>
+    <origin xyz="0.0 0 0.0996" rpy="0.0 0 0"/>
   </joint>
 </robot>
