@@ -76,6 +76,9 @@ PAPER_TABLE_II = {
                   "running_goal": {"SR": 67.6, "PT": 1.480, "PL": 9.277}},
 }
 
+# How the validator names a self-collision contact in its issues: "... self-collision forearm vs
+# wrist_3 ...", "... self pair 7 of arm 0: ...", or (older) "collision a0/forearm vs a0/wrist_3".
+_SELF_RE = re.compile(r"\bself-collision\b|\bself pair\b")
 _PAIR_RE = re.compile(r"collision (\S+?)/\S+ vs (\S+?)/\S+ at t")
 
 
@@ -114,8 +117,16 @@ def straight_line_distance(problem: Problem) -> float:
     return float(sum(np.linalg.norm(a.goal - a.start) for a in problem.arms))
 
 
-def _contact_is_self(issues: Iterable[str]) -> bool:
-    for issue in issues:
+def _contact_is_self(validation: dict[str, Any]) -> bool:
+    """Whether the validator's reported contact is between two links of one arm."""
+    group = validation.get("collision_group")  # a structured field, if the validator has one
+    if isinstance(group, str):
+        return group in ("self", "self_")
+    for issue in validation.get("issues", []):
+        if "collision" not in issue:
+            continue
+        if _SELF_RE.search(issue):
+            return True
         m = _PAIR_RE.search(issue)
         if m and m.group(1) == m.group(2):
             return True
@@ -134,7 +145,7 @@ def result_from_plan(scenario: str, variant: str, index: int, problem: Problem,
         n_arms=problem.n_arms, success=bool(plan.success), iterations=int(plan.iterations),
         planning_time_s=float(plan.planning_time_s), path_length=pl, straight_line=sl,
         pl_ratio=pl / sl if sl > 0 else float("nan"), collision_free=collision_free,
-        self_collision=(not collision_free) and _contact_is_self(v.get("issues", [])),
+        self_collision=(not collision_free) and _contact_is_self(v),
         min_distance=float(min_d) if min_d is not None else float("nan"),
         converged=bool(plan.converged), message=str(plan.message))
 
@@ -259,7 +270,7 @@ def _fmt(value: Any, digits: int) -> str:
 TABLE_COLUMNS = (
     # (header, key, digits)
     ("scenario", "scenario", 0), ("variant", "variant", 0), ("N", "n", 0), ("SR %", "SR", 1),
-    ("#CL", "CL", 0), ("PT mean (s)", "PT_mean", 4), ("PT median (s)", "PT_median", 4),
+    ("#CL", "CL", 0), ("#SCL", "SCL", 0), ("PT mean (s)", "PT_mean", 4), ("PT median (s)", "PT_median", 4),
     ("PT median all (s)", "PT_median_all", 4), ("PL (rad)", "PL", 3), ("PL/SL", "PL_ratio", 3),
     ("iters", "iterations", 1),
 )

@@ -40,6 +40,7 @@ Only problem values are produced here; ``write_instances`` writes them as TOML f
 
 from __future__ import annotations
 
+import inspect
 import math
 import tomllib
 import zlib
@@ -210,18 +211,30 @@ def _problem_dict(name: str, bases, starts, goals, obstacles, settings: Generato
 
 
 def min_distances(cell: CellCollision, q: np.ndarray, chunk: int = 640,
-                  groups: tuple[str, ...] = ALL_GROUPS) -> np.ndarray:
+                  groups: tuple[str, ...] = ALL_GROUPS,
+                  exact_below: float | None = None) -> np.ndarray:
     """Minimum signed distance over all pairs for each configuration q (M, N, 6) -> (M,).
 
-    ``groups``: which pair groups of ``CellCollision.evaluate`` count (default all).
+    ``groups``: which pair groups of ``CellCollision.evaluate`` count (default all). With
+    ``exact_below``, the collision model's broad phase may skip pairs whose bounding spheres are
+    farther apart than that: a result below ``exact_below`` is exact, one above it is only known
+    to be above it -- all that threshold tests below ``exact_below`` need, and much faster.
     """
     m = q.shape[0]
     out = np.empty(m)
+    kwargs = {"exact_below": exact_below} if exact_below is not None and _has_broad_phase(cell) else {}
     for lo in range(0, m, chunk):
         part = q[lo:lo + chunk]
-        out[lo:lo + len(part)] = _per_config_minimum(cell.evaluate(part, gradients=False),
+        out[lo:lo + len(part)] = _per_config_minimum(cell.evaluate(part, gradients=False, **kwargs),
                                                      len(part), groups)
     return out
+
+
+def _has_broad_phase(cell: CellCollision) -> bool:
+    try:
+        return "exact_below" in inspect.signature(cell.evaluate).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        return False
 
 
 def _per_config_minimum(dist, m: int, names: tuple[str, ...] = ALL_GROUPS) -> np.ndarray:
@@ -236,10 +249,12 @@ def _per_config_minimum(dist, m: int, names: tuple[str, ...] = ALL_GROUPS) -> np
 def straight_line_minimum(cell: CellCollision, starts: np.ndarray, goals: np.ndarray,
                           samples: int = 50, chunk: int = 640,
                           stop_at_collision: bool = False,
-                          groups: tuple[str, ...] = ALL_GROUPS) -> np.ndarray:
+                          groups: tuple[str, ...] = ALL_GROUPS,
+                          exact_below: float | None = None) -> np.ndarray:
     """Min distance along the straight joint-space line of each (start, goal) pair (P, N, 6).
 
-    With ``stop_at_collision`` the pairs after the first colliding one are left at +inf.
+    With ``stop_at_collision`` the pairs after the first colliding one are left at +inf;
+    ``exact_below`` as in ``min_distances``.
     """
     s = np.linspace(0.0, 1.0, samples)
     n_pairs = starts.shape[0]
@@ -249,7 +264,7 @@ def straight_line_minimum(cell: CellCollision, starts: np.ndarray, goals: np.nda
         a, b = starts[lo:lo + per_chunk], goals[lo:lo + per_chunk]
         line = a[:, None] + (b - a)[:, None] * s[None, :, None, None]  # (p, S, N, 6)
         d = min_distances(cell, line.reshape(-1, *a.shape[1:]), chunk=len(a) * samples,
-                          groups=groups)
+                          groups=groups, exact_below=exact_below)
         out[lo:lo + len(a)] = d.reshape(len(a), samples).min(axis=1)
         if stop_at_collision and np.any(out[lo:lo + len(a)] < 0):
             break
@@ -266,13 +281,14 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
     bases = np.array(sc.bases, dtype=float)
     n = sc.n_arms
     zeros = np.zeros((n, DOF))
+    exact = max(st.clearance, 0.0) + 0.05  # the tests below are at clearance and at 0
     for _ in range(st.max_obstacle_draws if sc.obstacles else 1):
         obstacles = draw_obstacles(rng, bases, st) if sc.obstacles else []
         template = parse_problem(_problem_dict(name, bases, zeros, zeros, obstacles, st))
         cell = CellCollision(template)
         for _ in range(st.max_batches):
             q = draw_configurations(rng, (2 * st.batch, n))
-            ok = min_distances(cell, q, st.chunk) > st.clearance
+            ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
             valid = q[ok]
             pairs = len(valid) // 2
             if pairs == 0:
@@ -280,7 +296,8 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
             starts, goals = valid[0:2 * pairs:2], valid[1:2 * pairs:2]
             line_min = straight_line_minimum(cell, starts, goals, st.line_samples, st.chunk,
                                              stop_at_collision=True,
-                                             groups=LINE_COLLISION_GROUPS[st.line_collision])
+                                             groups=LINE_COLLISION_GROUPS[st.line_collision],
+                                             exact_below=exact)
             hits = np.flatnonzero(line_min < 0.0)
             if len(hits):
                 k = int(hits[0])

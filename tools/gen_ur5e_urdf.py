@@ -15,8 +15,9 @@ rotated by pi about z). ``flange`` is UR's tool flange (tool0 with no TCP offset
 
 Collision geometry
 ------------------
-Capsules that enclose the real arm's housings and tubes with a few millimetres to spare
-(cross-checked against published sphere approximations of UR's meshes). Capsules keep
+Capsules that enclose the real arm's housings and tubes with at least 5 mm to spare
+(checked against a published sphere approximation of UR's meshes, mapped through the ROS
+ur_description frames). Capsules keep
 distances and their gradients cheap and smooth. Pinocchio ignores URDF ``<capsule>``; the
 planner parses these elements itself and adds coal capsules (planner/robot.py).
 """
@@ -59,18 +60,18 @@ CAPSULES: dict[str, list[tuple[str, tuple[float, float, float], tuple[float, flo
     # below the floor, which is fine: the base is bolted to it.
     "base_link": [("base", (0.0, 0.0, 0.03), (0.0, 0.0, 0.11), 0.080)],
     # Shoulder-lift housing, along the lift axis (-y of this frame) at shoulder height.
-    "shoulder_link": [("shoulder", (0.0, 0.015, 0.1625), (0.0, -0.07, 0.1625), 0.095)],
+    "shoulder_link": [("shoulder", (0.0, 0.015, 0.1625), (0.0, -0.07, 0.1625), 0.105)],
     # Upper-arm tube with both joint housings, offset 0.138 m along the lift axis.
-    "upper_arm_link": [("upper_arm", (0.0, 0.0, 0.14), (-0.425, 0.0, 0.14), 0.085)],
+    "upper_arm_link": [("upper_arm", (0.0, 0.0, 0.14), (-0.425, 0.0, 0.14), 0.088)],
     # Elbow housing (along the elbow axis) and the forearm tube, offset 0.007 m.
     "forearm_link": [
-        ("elbow", (0.0, 0.0, -0.005), (0.0, 0.0, 0.045), 0.085),
-        ("forearm", (-0.05, 0.0, 0.008), (-0.3922, 0.0, 0.0), 0.072),
+        ("elbow", (0.0, 0.0, -0.005), (0.0, 0.0, 0.045), 0.088),
+        ("forearm", (-0.05, 0.0, 0.008), (-0.3922, 0.0, 0.0), 0.077),
     ],
     # Wrist 1 housing along its axis up to the wrist-2 axis, which it partly carries.
-    "wrist_1_link": [("wrist_1", (0.0, 0.0, 0.07), (0.0, 0.0, 0.13), 0.075)],
+    "wrist_1_link": [("wrist_1", (0.0, 0.0, 0.07), (0.0, 0.0, 0.13), 0.078)],
     # Wrist 2 housing along its axis up to the wrist-3 axis.
-    "wrist_2_link": [("wrist_2", (0.0, 0.0, 0.055), (0.0, 0.0, 0.0997), 0.078)],
+    "wrist_2_link": [("wrist_2", (0.0, 0.0, 0.055), (0.0, 0.0, 0.0997), 0.082)],
     # Wrist 3 housing and tool flange (Ø63 mm) along the tool axis.
     "wrist_3_link": [("wrist_3", (0.0, 0.0, 0.045), (0.0, 0.0, 0.09), 0.050)],
 }

@@ -22,89 +22,89 @@
     <inertial>
       <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.01864045625" ixy="0" ixz="0" iyy="0.01864045625" iyz="0" izz="0.0169715125"/>
+      <inertia ixx="0.02168059791666667" ixy="0" ixz="0" iyy="0.02168059791666667" iyz="0" izz="0.020732512499999998"/>
     </inertial>
     <visual name="shoulder">
       <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
-      <geometry><capsule radius="0.095" length="0.085"/></geometry>
+      <geometry><capsule radius="0.105" length="0.085"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="shoulder">
       <origin xyz="0.0 -0.027500000000000004 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
-      <geometry><capsule radius="0.095" length="0.085"/></geometry>
+      <geometry><capsule radius="0.105" length="0.085"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
       <origin xyz="-0.2125 0.0 0.14" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.1892119125" ixy="0" ixz="0" iyy="0.1892119125" iyz="0" izz="0.029109525000000004"/>
+      <inertia ixx="0.19231827149999994" ixy="0" ixz="0" iyy="0.19231827149999994" iyz="0" izz="0.031200575999999997"/>
     </inertial>
     <visual name="upper_arm">
       <origin xyz="-0.2125 0.0 0.14" rpy="0.0 1.5707963267948966 3.141592653589793"/>
-      <geometry><capsule radius="0.085" length="0.425"/></geometry>
+      <geometry><capsule radius="0.088" length="0.425"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="upper_arm">
       <origin xyz="-0.2125 0.0 0.14" rpy="0.0 1.5707963267948966 3.141592653589793"/>
-      <geometry><capsule radius="0.085" length="0.425"/></geometry>
+      <geometry><capsule radius="0.088" length="0.425"/></geometry>
     </collision>
   </link>
   <link name="forearm_link">
     <inertial>
       <origin xyz="-0.11055 0.0 0.012" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.048442414642455606" ixy="0" ixz="0" iyy="0.048442414642455606" iyz="0" izz="0.010281175000000002"/>
+      <inertia ixx="0.04942185629265991" ixy="0" ixz="0" iyy="0.04942185629265991" iyz="0" izz="0.011019712"/>
     </inertial>
     <visual name="elbow">
       <origin xyz="0.0 0.0 0.02" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.085" length="0.049999999999999996"/></geometry>
+      <geometry><capsule radius="0.088" length="0.049999999999999996"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="elbow">
       <origin xyz="0.0 0.0 0.02" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.085" length="0.049999999999999996"/></geometry>
+      <geometry><capsule radius="0.088" length="0.049999999999999996"/></geometry>
     </collision>
     <visual name="forearm">
       <origin xyz="-0.2211 0.0 0.004" rpy="0.0 1.5941702106184301 3.141592653589793"/>
-      <geometry><capsule radius="0.072" length="0.34229349979221046"/></geometry>
+      <geometry><capsule radius="0.077" length="0.34229349979221046"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="forearm">
       <origin xyz="-0.2211 0.0 0.004" rpy="0.0 1.5941702106184301 3.141592653589793"/>
-      <geometry><capsule radius="0.072" length="0.34229349979221046"/></geometry>
+      <geometry><capsule radius="0.077" length="0.34229349979221046"/></geometry>
     </collision>
   </link>
   <link name="wrist_1_link">
     <inertial>
       <origin xyz="0.0 0.0 0.1" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.00400725" ixy="0" ixz="0" iyy="0.00400725" iyz="0" izz="0.003853125"/>
+      <inertia ixx="0.00425796" ixy="0" ixz="0" iyy="0.00425796" iyz="0" izz="0.004167540000000001"/>
     </inertial>
     <visual name="wrist_1">
       <origin xyz="0.0 0.0 0.1" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.075" length="0.06"/></geometry>
+      <geometry><capsule radius="0.078" length="0.06"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="wrist_1">
       <origin xyz="0.0 0.0 0.1" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.075" length="0.06"/></geometry>
+      <geometry><capsule radius="0.078" length="0.06"/></geometry>
     </collision>
   </link>
   <link name="wrist_2_link">
     <inertial>
       <origin xyz="0.0 0.0 0.07735" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.00360828975" ixy="0" ixz="0" iyy="0.00360828975" iyz="0" izz="0.0039546"/>
+      <inertia ixx="0.003924363083333333" ixy="0" ixz="0" iyy="0.003924363083333333" iyz="0" izz="0.0043706000000000005"/>
     </inertial>
     <visual name="wrist_2">
       <origin xyz="0.0 0.0 0.07735" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.078" length="0.0447"/></geometry>
+      <geometry><capsule radius="0.082" length="0.0447"/></geometry>
       <material name="ur_grey"/>
     </visual>
     <collision name="wrist_2">
       <origin xyz="0.0 0.0 0.07735" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.078" length="0.0447"/></geometry>
+      <geometry><capsule radius="0.082" length="0.0447"/></geometry>
     </collision>
   </link>
   <link name="wrist_3_link">

@@ -1,0 +1,472 @@
+"""The ``ilqarm`` command line.
+
+    ilqarm plan PROBLEM.toml --out plan.json     plan one problem (.toml or .json)
+    ilqarm plan PROBLEMS_DIR --out PLANS_DIR     plan every *.toml / *.json in a directory
+    ilqarm scenarios SCENARIO --count N --seed S --out DIR
+    ilqarm bench [--scenarios ...] [--count 250] [--seed 0] [--variants ...] [--out bench-out]
+
+Exit codes: 0 success (every problem solved), 1 internal error, 2 bad input (a problem file or
+an argument; nothing is written for that problem), 3 not solved (the best plan found is still
+written, with ``"success": false``). A batch exits 2 if any input was bad, else 3 if any problem
+was not solved, else 0.
+
+Subcommands are registered in ``SUBCOMMANDS``: each entry adds its own argparse sub-parser and
+sets ``func`` to the function that runs it (``cmd_<name>(args) -> int``). To add a subcommand,
+write an ``add_<name>(subparsers)`` function and append it to ``SUBCOMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, TextIO
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_BAD_INPUT = 2
+EXIT_UNSOLVED = 3
+
+PROBLEM_SUFFIXES = (".toml", ".json")
+
+# The names the arguments accept, kept here so that building the parser (``ilqarm --help``, and
+# the subcommands that do not plan) does not import the planner (pinocchio, coal). They mirror
+# planner.scenarios.SCENARIOS and planner.bench.VARIANTS (a test checks they agree).
+SCENARIO_NAMES = ("ring2", "ring3", "ring4", "ring2_obs", "cell", "cell_obs")
+VARIANT_NAMES = ("full", "no_self_collision", "pseudo_huber", "running_goal")
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+def _err(message: str) -> None:
+    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def _csv_list(known: tuple[str, ...], what: str) -> Callable[[str], list[str]]:
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"empty list of {what}")
+        if items == ["all"]:
+            return list(known)
+        bad = [t for t in items if t not in known]
+        if bad:
+            raise argparse.ArgumentTypeError(
+                f"unknown {what} {', '.join(bad)} (known: {', '.join(known)})")
+        return list(dict.fromkeys(items))
+    return parse
+
+
+def _planner_options(args):
+    from planner.solver import PlannerOptions
+
+    overrides = {}
+    if getattr(args, "max_iterations", None) is not None:
+        overrides["max_iterations"] = args.max_iterations
+    if getattr(args, "time_limit", None) is not None:
+        overrides["time_limit"] = args.time_limit
+    return PlannerOptions.variant(args.variant, **overrides), overrides
+
+
+def _add_planner_arguments(p: argparse.ArgumentParser, variant: bool) -> None:
+    p.add_argument("--max-iterations", type=_positive_int, default=None,
+                   help="iteration limit (default: the planner's, 200)")
+    p.add_argument("--time-limit", type=_positive_float, default=None, metavar="SECONDS",
+                   help="planning time limit per problem (default: the planner's, 120 s)")
+    if variant:
+        p.add_argument("--variant", choices=VARIANT_NAMES, default="full",
+                       help="planner configuration (the paper's ablations; default: full)")
+
+
+class ProgressBar:
+    """A one-line text progress bar on a stream: ``[####....] 37/250 ring2 full SR 97.3%``.
+
+    On a terminal the line is redrawn in place; otherwise (logs, pipes) a line is written at
+    every 10 % and at the end, so logs stay readable.
+    """
+
+    def __init__(self, stream: TextIO | None = None, width: int = 30):
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_decile = -1
+        self._open = False
+
+    def update(self, done: int, total: int, label: str) -> None:
+        frac = done / total if total else 1.0
+        filled = int(round(frac * self.width))
+        line = f"[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} {label}"
+        if self.tty:
+            self.stream.write("\r" + line + "\033[K")
+            self._open = True
+            if done >= total:
+                self.stream.write("\n")
+                self._open = False
+        else:
+            decile = int(frac * 10)
+            if decile != self._last_decile or done >= total:
+                self.stream.write(line + "\n")
+                self._last_decile = decile
+        self.stream.flush()
+        if done >= total:
+            self._last_decile = -1
+
+    def close(self) -> None:
+        if self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open = False
+
+
+# ---------------------------------------------------------------------------------------------
+# plan
+
+def add_plan(subparsers) -> None:
+    p = subparsers.add_parser(
+        "plan", help="plan a problem file, or every problem file in a directory",
+        description="Plan coordinated motion with the ILQ game. Exit 0 solved, 3 not solved "
+                    "(best plan written), 2 bad input (nothing written).")
+    p.add_argument("problem", type=Path, help="problem file (.toml/.json) or a directory of them")
+    p.add_argument("--out", "-o", type=Path, required=True,
+                   help="plan JSON file (or a directory: <stem>.json inside); for a directory "
+                        "input, the output directory")
+    _add_planner_arguments(p, variant=True)
+    p.set_defaults(func=cmd_plan)
+
+
+def _summary_line(name: str, plan, out: Path) -> str:
+    status = "solved" if plan.success else "NOT SOLVED"
+    line = (f"{name}: {status}  iterations {plan.iterations}  time {plan.planning_time_s:.3f} s"
+            f"  path {plan.path_length():.3f} rad  -> {out}")
+    if not plan.success and plan.message:
+        message = plan.message if len(plan.message) <= 200 else plan.message[:197] + "..."
+        line += f"  ({message})"
+    return line
+
+
+def _plan_one(path: Path, out: Path, options) -> int:
+    """Load, plan and save one problem; returns its exit code (prints its summary line)."""
+    from planner.problem import ProblemError, load_problem
+    from planner.solver import plan as run_planner
+
+    try:
+        problem = load_problem(path)
+    except ProblemError as exc:
+        _err(f"{path}: bad problem: {exc}")
+        return EXIT_BAD_INPUT
+    try:
+        result = run_planner(problem, options)
+    except Exception as exc:  # planner bug: report, do not write anything
+        _err(f"{path}: planner error: {type(exc).__name__}: {exc}")
+        traceback.print_exc(file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        result.save(out)
+    except OSError as exc:
+        _err(f"{out}: cannot write the plan: {exc.strerror or exc}")
+        return EXIT_ERROR
+    print(_summary_line(problem.name, result, out), flush=True)
+    return EXIT_OK if result.success else EXIT_UNSOLVED
+
+
+def cmd_plan(args) -> int:
+    options, _ = _planner_options(args)
+    src: Path = args.problem
+    if src.is_dir():
+        return _plan_dir(src, args.out, options)
+    if not src.exists():
+        _err(f"{src}: no such file or directory")
+        return EXIT_BAD_INPUT
+    out: Path = args.out
+    if out.is_dir() or str(args.out).endswith(("/", os.sep)):
+        out = out / f"{src.stem}.json"
+    return _plan_one(src, out, options)
+
+
+def _plan_dir(src: Path, out_dir: Path, options) -> int:
+    files = sorted(f for f in src.iterdir()
+                   if f.is_file() and f.suffix.lower() in PROBLEM_SUFFIXES)
+    if not files:
+        _err(f"{src}: no problem files (*.toml, *.json)")
+        return EXIT_BAD_INPUT
+    if out_dir.exists() and not out_dir.is_dir():
+        _err(f"{out_dir}: exists and is not a directory")
+        return EXIT_BAD_INPUT
+    out_dir.mkdir(parents=True, exist_ok=True)
+    codes: dict[int, int] = {}
+    seen: dict[str, Path] = {}
+    for f in files:
+        if f.stem in seen:
+            _err(f"{f}: bad problem: same stem as {seen[f.stem]} (the plans would overwrite "
+                 f"each other); skipped")
+            code = EXIT_BAD_INPUT
+        else:
+            seen[f.stem] = f
+            code = _plan_one(f, out_dir / f"{f.stem}.json", options)
+        codes[code] = codes.get(code, 0) + 1
+    n = len(files)
+    print(f"{n} problem(s): {codes.get(EXIT_OK, 0)} solved, {codes.get(EXIT_UNSOLVED, 0)} not "
+          f"solved, {codes.get(EXIT_BAD_INPUT, 0)} bad input, {codes.get(EXIT_ERROR, 0)} "
+          f"planner error(s); plans in {out_dir}", flush=True)
+    for code in (EXIT_BAD_INPUT, EXIT_ERROR, EXIT_UNSOLVED):
+        if codes.get(code):
+            return code
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# scenarios
+
+def add_scenarios(subparsers) -> None:
+    names = SCENARIO_NAMES
+    p = subparsers.add_parser(
+        "scenarios", help="generate benchmark problem files",
+        description="Generate random instances of the paper's scenarios as problem TOML files "
+                    "(ring2/3/4: 2/3/4 arms on a 0.6 m circle; ring2_obs: ring2 with 3-5 "
+                    "obstacles; cell: the real cell, two UR5e 0.8 m apart; cell_obs: with "
+                    "obstacles). Starts and goals are collision-free; the straight-line motion "
+                    "collides.")
+    p.add_argument("scenario", type=_csv_list(names, "scenario"),
+                   help=f"scenario name ({', '.join(names)}), a comma-separated list or 'all'")
+    p.add_argument("--count", "-n", type=_positive_int, default=10, help="instances (default 10)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", "-o", type=Path, required=True,
+                   help="output directory (for several scenarios: one sub-directory each)")
+    _add_generator_arguments(p)
+    p.set_defaults(func=cmd_scenarios)
+
+
+def _add_generator_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--line-collision", choices=("any", "inter"), default="any",
+                   help="keep instances whose straight-line motion has any contact (default, the "
+                        "paper's criterion) or an arm-arm contact ('inter')")
+
+
+def _generator_settings(args):
+    from planner.scenarios import GeneratorSettings
+
+    return GeneratorSettings(line_collision=args.line_collision)
+
+
+def cmd_scenarios(args) -> int:
+    from planner.scenarios import GenerationError, write_instances
+
+    bar = ProgressBar()
+    for name in args.scenario:
+        out = args.out if len(args.scenario) == 1 else args.out / name
+        try:
+            paths = write_instances(
+                name, args.count, out, seed=args.seed, settings=_generator_settings(args),
+                on_instance=lambda done, total, _p, name=name: bar.update(
+                    done, total, f"generating {name}"))
+        except GenerationError as exc:
+            bar.close()
+            _err(str(exc))
+            return EXIT_ERROR
+        except OSError as exc:
+            bar.close()
+            _err(f"{out}: cannot write: {exc.strerror or exc}")
+            return EXIT_ERROR
+        print(f"{name}: wrote {len(paths)} problem(s) to {out}", flush=True)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# bench
+
+def add_bench(subparsers) -> None:
+    names = SCENARIO_NAMES
+    p = subparsers.add_parser(
+        "bench", help="run the paper's benchmark and print its table",
+        description="Generate N instances per scenario (the same for every variant), plan them "
+                    "with every variant and report SR, PT, PL, PL/straight-line, iterations and "
+                    "#CL. Writes table.md, results.csv, results.json, instances.jsonl and the "
+                    "instances (instances/<scenario>/*.toml) into --out.")
+    p.add_argument("--scenarios", type=_csv_list(names, "scenario"), default=list(names),
+                   help=f"comma-separated scenarios (default: all: {','.join(names)})")
+    p.add_argument("--count", "-n", type=_positive_int, default=250,
+                   help="instances per scenario (default 250, the paper's)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--variants", type=_csv_list(VARIANT_NAMES, "variant"),
+                   default=list(VARIANT_NAMES),
+                   help=f"comma-separated planner variants (default: all: {','.join(VARIANT_NAMES)})")
+    p.add_argument("--out", "-o", type=Path, default=Path("bench-out"),
+                   help="output directory (default bench-out/)")
+    _add_planner_arguments(p, variant=False)
+    _add_generator_arguments(p)
+    p.set_defaults(func=cmd_bench)
+
+
+def machine_info() -> dict[str, object]:
+    """Where and when a benchmark ran (for BENCHMARKS.md)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info: dict[str, object] = {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cpu": cpu, "cpu_count": os.cpu_count(), "platform": platform.platform(),
+        "python": platform.python_version(),
+    }
+    try:
+        import numpy
+        info["numpy"] = numpy.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        repo = Path(__file__).resolve().parents[1]
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+                                capture_output=True, text=True, timeout=5)
+        if commit.returncode == 0:
+            info["commit"] = commit.stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain"],
+                                   capture_output=True, text=True, timeout=5)
+            info["dirty"] = bool(dirty.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
+def cmd_bench(args) -> int:
+    from planner import bench
+    from planner.scenarios import GenerationError, generate, write_problems
+
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        _err(f"{out}: exists and is not a directory")
+        return EXIT_BAD_INPUT
+    _, overrides = _planner_options(argparse.Namespace(
+        variant="full", max_iterations=args.max_iterations, time_limit=args.time_limit))
+    bar = ProgressBar()
+    started = time.perf_counter()
+
+    # 1. Instances: generated once, shared by every variant, kept next to the results.
+    instances = {}
+    for name in args.scenarios:
+        try:
+            problems = generate(name, args.count, seed=args.seed,
+                                settings=_generator_settings(args),
+                                on_instance=lambda d, t, _p, name=name: bar.update(
+                                    d, t, f"generating {name}"))
+        except GenerationError as exc:
+            bar.close()
+            _err(str(exc))
+            return EXIT_ERROR
+        write_problems(problems, out / "instances" / name)
+        instances[name] = problems
+
+    # 2. Plan, streaming every instance's result to instances.jsonl.
+    counts: dict[tuple[str, str], list[int]] = {}
+
+    def on_result(scenario, variant, index, total, plan):
+        c = counts.setdefault((scenario, variant), [0, 0])
+        c[0] += 1
+        c[1] += int(plan is not None and plan.success)
+        bar.update(index + 1, total, f"{scenario} {variant} SR {100.0 * c[1] / c[0]:.1f}%")
+
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "instances.jsonl").open("w") as jsonl:
+        results = bench.run_benchmark(
+            instances, args.variants, overrides, on_result=on_result,
+            on_record=lambda r: bench.append_jsonl(r, jsonl))
+    bar.close()
+
+    # 3. The table.
+    rows = bench.summarize(results)
+    table = bench.format_markdown(rows)
+    info = machine_info()
+    info["wall_time_s"] = round(time.perf_counter() - started, 1)
+    settings = {"scenarios": args.scenarios, "variants": args.variants, "count": args.count,
+                "seed": args.seed, "line_collision": args.line_collision, **overrides}
+    header = (f"ilqarm bench: {args.count} instance(s) per scenario, seed {args.seed}, "
+              f"{info['date']}, {info['cpu']} ({info['cpu_count']} CPUs), "
+              f"commit {info.get('commit', '?')}{' (dirty)' if info.get('dirty') else ''}\n\n")
+    legend = ("\nSR: success rate. #CL: final trajectories not collision-free (#SCL: of them, "
+              "with a self-collision contact). PT: planning "
+              "time, mean and median over successes, median over all. PL: path length (rad, "
+              "all arms) over successes. PL/SL: mean ratio of path length to the straight-line "
+              "joint distance. iters: mean iterations.\n")
+    print(table, end="", flush=True)
+    (out / "table.md").write_text(header + table + legend)
+    bench.write_csv(rows, out / "results.csv")
+    bench.write_json({"settings": settings, "machine": info, "rows": rows}, out / "results.json")
+    print(f"results in {out}/ (table.md, results.csv, results.json, instances.jsonl)",
+          file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# dispatch
+
+SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ilqarm", description="Coordinated multi-arm (UR5e) motion planning with iterative "
+                                   "LQ games.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        _err("interrupted")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
