@@ -48,7 +48,7 @@ class CostWeights:
     velocity_fraction: float = 0.9  # penalize |qd| above this fraction of the limit
     position: float = 1.0e3
     position_margin: float = 0.05  # rad inside the position limits
-    acceleration: float = 1.0e2
+    acceleration: float = 1.0e4
     acceleration_fraction: float = 0.9
 
 
@@ -174,7 +174,7 @@ class GameCost:
         err = q - self.goal
         goal_w, rest_w = w.goal * self.terminal_scale, w.rest * self.terminal_scale
         if w.running_goal:
-            costs["goal"] = 0.5 * w.goal * np.einsum("m,mnj->n", knot_w[:-1], err[:-1] ** 2)
+            costs["goal"] = 0.5 * goal_w * np.einsum("m,mnj->n", knot_w[:-1], err[:-1] ** 2)
         else:
             costs["goal"] = 0.5 * goal_w * np.sum(err[-1] ** 2, axis=-1)
         costs["rest"] = 0.5 * rest_w * np.sum(qd[-1] ** 2, axis=-1)
@@ -206,8 +206,8 @@ class GameCost:
             Q[:, i, idx_v, idx_v] += dv
             Q[:, i, idx_q, idx_q] += dp
             if w.running_goal:
-                l[:-1, i, sq] += kw[:-1] * w.goal * err[:-1, i]
-                Q[:-1, i, idx_q, idx_q] += knot_w[:-1, None] * w.goal
+                l[:-1, i, sq] += kw[:-1] * goal_w * err[:-1, i]
+                Q[:-1, i, idx_q, idx_q] += knot_w[:-1, None] * goal_w
             else:
                 l[-1, i, sq] += goal_w * err[-1, i]
                 Q[-1, i, idx_q, idx_q] += goal_w

@@ -37,9 +37,13 @@ class PlannerOptions:
     convergence_threshold: float = 0.1  # rad: largest joint change between iterates
     initial_step: float = 1.0  # eta for the first line-search trial
     line_search_steps: int = 10  # halvings of eta before the step is given up
-    initialization: str = "straight"  # "straight": rest-to-rest line to the goal; "rest": stay
+    # Initial strategies tried in turn until one converges to a valid plan, all within the one
+    # iteration and time budget: "straight" (rest-to-rest line to the goal), "retract" (via
+    # each arm pointing straight up, halfway), "rest" (stay at the start).
+    initializations: tuple[str, ...] = ("straight", "retract")
     collision_escalation: float = 10.0  # factor on collision weights when stuck in contact
-    max_escalations: int = 3
+    max_escalations: int = 3  # per initialization
+    max_collision_substeps: int = 8  # finest collision sampling of the cost (per step)
     validation_clearance: float = 0.01  # m: capsules may not come closer (they already enclose the arm)
     validation_substeps: int = 10
     goal_tolerance: float = 0.05  # rad, every joint
@@ -57,8 +61,8 @@ class PlannerOptions:
         if name == "pseudo_huber":
             return replace(base, weights=replace(w, pseudo_huber_delta=1.0))
         if name == "running_goal":
-            # Spread the goal pressure over the horizon with the same total weight.
-            return replace(base, weights=replace(w, running_goal=True, goal=w.goal / 10.0))
+            # The goal term paid at every knot instead of the last, with the same weight.
+            return replace(base, weights=replace(w, running_goal=True))
         raise ValueError(f"unknown planner variant {name!r}")
 
 
@@ -77,15 +81,32 @@ class IterationRecord:
     collision_scale: float
 
 
-def _initial_controls(problem: Problem, options: PlannerOptions) -> np.ndarray:
+def _rest_to_rest_controls(deltas: list[np.ndarray], steps: list[int], dt: float) -> np.ndarray:
+    """Controls (sum(steps), N*6) for consecutive rest-to-rest legs moving by ``deltas``."""
+    legs = []
+    for delta, T in zip(deltas, steps):
+        _, _, acc = rest_to_rest_profile(T, dt)
+        legs.append((acc[:, None, None] * delta[None]).reshape(T, -1))
+    return np.concatenate(legs)
+
+
+def initial_controls(problem: Problem, name: str) -> np.ndarray:
+    """The controls of a named initial strategy (open loop, no feedback)."""
     T, N = problem.steps, problem.n_arms
-    if options.initialization == "rest":
+    start = np.array([a.start for a in problem.arms])
+    goal = np.array([a.goal for a in problem.arms])
+    if name == "rest":
         return np.zeros((T, N * DOF))
-    if options.initialization != "straight":
-        raise ValueError(f"unknown initialization {options.initialization!r}")
-    _, _, acc = rest_to_rest_profile(T, problem.dt)
-    delta = np.array([a.goal - a.start for a in problem.arms])  # (N, 6)
-    return (acc[:, None, None] * delta[None]).reshape(T, N * DOF)
+    if name == "straight":
+        return _rest_to_rest_controls([goal - start], [T], problem.dt)
+    if name == "retract":
+        # Halfway, every arm points straight up (shoulder lift -pi/2, elbow 0), the pose that
+        # keeps an arm farthest from its neighbours and from obstacles between the arms.
+        via = (start + goal) / 2
+        via[:, 1], via[:, 2] = -np.pi / 2, 0.0
+        half = T // 2
+        return _rest_to_rest_controls([via - start, goal - via], [half, T - half], problem.dt)
+    raise ValueError(f"unknown initialization {name!r}")
 
 
 def _rollout(strategy: LQStrategy, X: np.ndarray, U: np.ndarray, eta: float,
@@ -101,6 +122,33 @@ def _rollout(strategy: LQStrategy, X: np.ndarray, U: np.ndarray, eta: float,
         x = A @ x + B @ u
         Xn[t + 1] = x
     return Xn, Un
+
+
+@dataclass
+class _Budget:
+    """Iterations and time shared by all initializations of one solve."""
+
+    max_iterations: int
+    deadline: float  # perf_counter time
+    used: int = 0
+
+    def exhausted(self) -> bool:
+        return self.used >= self.max_iterations or time.perf_counter() > self.deadline
+
+
+@dataclass
+class _Attempt:
+    X: np.ndarray
+    U: np.ndarray
+    ev: CostEvaluation
+    report: object
+    converged: bool
+    message: str
+    init: str = ""
+
+    def rank(self) -> tuple:
+        r = self.report
+        return (r.valid, r.collision_free, r.min_distance)
 
 
 class ILQGameSolver:
@@ -133,51 +181,96 @@ class ILQGameSolver:
                     and np.all(np.abs(qd) <= lim.velocity))
 
     def solve(self, on_iteration: Callable[[IterationRecord], None] | None = None,
-              initial_controls: np.ndarray | None = None) -> Plan:
+              initial: np.ndarray | None = None) -> Plan:
+        """Run the ILQ game from each initialization in turn (or from ``initial`` controls)."""
         start_time = time.perf_counter()
         p, o = self.problem, self.options
+        starts = [("given", initial)] if initial is not None else [
+            (name, None) for name in o.initializations]
+        budget = _Budget(o.max_iterations, start_time + o.time_limit)
+        best = None
+        for name, controls in starts:
+            U0 = initial_controls(p, name) if controls is None else np.array(controls, float)
+            attempt = self._attempt(U0, budget, on_iteration, start_time)
+            attempt.init = name
+            if best is None or attempt.rank() > best.rank():
+                best = attempt
+            if attempt.report.valid or budget.exhausted():
+                break
+        X, U, ev, report = best.X, best.U, best.ev, best.report
         N = p.n_arms
+        q, qd = split_state(X, N)
+        elapsed = time.perf_counter() - start_time
+        message = best.message
+        if not best.converged and report.valid:
+            message = f"{message}; final trajectory valid"
+        if len(starts) > 1:
+            message = f"{message} (initialization: {best.init})"
+        return Plan(
+            problem=p.name, dt=p.dt, arm_names=tuple(a.name for a in p.arms), q=q, qd=qd,
+            qdd=U.reshape(-1, N, DOF), success=bool(report.valid and elapsed <= o.time_limit),
+            iterations=budget.used, planning_time_s=elapsed, route=f"ilq:{best.init}",
+            converged=best.converged,
+            message=message if report.valid else f"{message}: {'; '.join(report.issues)}",
+            costs=ev.costs.tolist(), validation=report.to_dict())
+
+    def _attempt(self, U: np.ndarray, budget: "_Budget",
+                 on_iteration: Callable[[IterationRecord], None] | None,
+                 start_time: float) -> "_Attempt":
+        p, o = self.problem, self.options
+        N = p.n_arms
+        self.cost.collision_scale = self.cost.terminal_scale = 1.0
+        self.cost.substeps = max(1, int(o.weights.collision_substeps))
         x0 = join_state(np.array([a.start for a in p.arms]), np.zeros((N, DOF)))
-        U = _initial_controls(p, o) if initial_controls is None else np.array(initial_controls, float)
         X = rollout_open_loop(x0, U, p.dt, N)
         ev = self._evaluate(X, U)
         merit = float(ev.costs.sum())
         escalations, converged, report = 0, False, None
         message = "iteration limit reached"
-        iteration = 0
-        for iteration in range(1, o.max_iterations + 1):
+        while not budget.exhausted():
+            budget.used += 1
+            report = None
             strategy = solve_lq_game(ev.game)
-            eta, accepted = o.initial_step, None
+            eta, accepted, change = o.initial_step, None, None
+            q_old, _ = split_state(X, N)
             for _ in range(o.line_search_steps):
                 Xn, Un = _rollout(strategy, X, U, eta, self.A, self.B)
+                if change is None:
+                    # Convergence is judged on the full LQ step, not on the step the line
+                    # search kept: a short accepted step says nothing about stationarity.
+                    change = float(np.max(np.abs(split_state(Xn, N)[0] - q_old)))
                 evn = self._evaluate(Xn, Un)
                 if float(evn.costs.sum()) < merit:
                     accepted = (Xn, Un, evn)
                     break
                 eta *= 0.5
             if accepted is None:
-                change, eta = 0.0, 0.0
+                eta, step = 0.0, 0.0
             else:
-                qn, _ = split_state(accepted[0], N)
-                q_old, _ = split_state(X, N)
-                change = float(np.max(np.abs(qn - q_old)))
+                step = float(np.max(np.abs(split_state(accepted[0], N)[0] - q_old)))
                 X, U, ev = accepted
                 merit = float(ev.costs.sum())
-            elapsed = time.perf_counter() - start_time
             if on_iteration is not None:
                 q, qd = split_state(X, N)
-                on_iteration(IterationRecord(iteration, ev.costs.copy(), eta, change, q.copy(),
-                                             qd.copy(), ev.distances.minimum(), elapsed,
+                on_iteration(IterationRecord(budget.used, ev.costs.copy(), eta, change, q.copy(),
+                                             qd.copy(), ev.distances.minimum(),
+                                             time.perf_counter() - start_time,
                                              self.cost.collision_scale))
-            if change < o.convergence_threshold:
-                if self._knot_feasible(X, ev):
-                    report = self._validate(X, U)
-                    if report.valid:
-                        converged, message = True, "converged"
-                        break
-                colliding = ev.distances.minimum() < o.validation_clearance or (
-                    report is not None and not report.collision_free)
-                if escalations < o.max_escalations and (colliding or accepted is None):
+            stationary = change < o.convergence_threshold or accepted is None
+            if (stationary or step < o.convergence_threshold) and self._knot_feasible(X, ev):
+                report = self._validate(X, U)
+                if report.valid:
+                    converged, message = True, "converged"
+                    break
+            if stationary:
+                sampled_contact = ev.distances.minimum() < o.validation_clearance
+                colliding = sampled_contact or (report is not None and not report.collision_free)
+                if colliding and not sampled_contact and self.cost.substeps < o.max_collision_substeps:
+                    # The contact falls between the cost's collision samples: sample finer.
+                    self.cost.substeps *= 2
+                    ev = self._evaluate(X, U)
+                    merit = float(ev.costs.sum())
+                elif escalations < o.max_escalations and (colliding or accepted is None):
                     # Stuck: in contact, or at a point where no step lowers the cost without
                     # meeting the goal. Raise the violated term's weight and go on.
                     escalations += 1
@@ -190,22 +283,12 @@ class ILQGameSolver:
                 elif accepted is None or colliding:
                     message = "converged in collision" if colliding else "no descent step"
                     break
-                report = None
-            if elapsed > o.time_limit:
+        else:
+            if time.perf_counter() > budget.deadline:
                 message = "time limit reached"
-                break
         if report is None or not converged:
             report = self._validate(X, U)
-        q, qd = split_state(X, N)
-        elapsed = time.perf_counter() - start_time
-        if not converged and report.valid:
-            message = f"{message}; final trajectory valid"
-        return Plan(
-            problem=p.name, dt=p.dt, arm_names=tuple(a.name for a in p.arms), q=q, qd=qd,
-            qdd=U.reshape(-1, N, DOF), success=bool(report.valid and elapsed <= o.time_limit),
-            iterations=iteration, planning_time_s=elapsed, route="ilq", converged=converged,
-            message=message if report.valid else f"{message}: {'; '.join(report.issues)}",
-            costs=ev.costs.tolist(), validation=report.to_dict())
+        return _Attempt(X, U, ev, report, converged, message)
 
     def _validate(self, X: np.ndarray, U: np.ndarray):
         q, qd = split_state(X, self.problem.n_arms)
