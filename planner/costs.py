@@ -35,7 +35,9 @@ from .robot import DOF
 @dataclass(frozen=True)
 class CostWeights:
     safety_margin: float = 0.05  # d_s (m)
-    collision_substeps: int = 2  # collision samples per step (knot + midpoint): no tunnelling
+    # Collision samples per step (None: from the thinnest geometry, see GameCost); the solver
+    # doubles it when a contact falls between samples.
+    collision_substeps: int | None = None
     self_collision: float = 2.0e4  # w_s; 0 disables the term (paper's ablation)
     inter_arm: float = 2.0e4  # w_t
     environment: float = 2.0e4  # w_e
@@ -78,8 +80,24 @@ class GameCost:
         self.q_lo = lim.position_lower + weights.position_margin
         self.q_hi = lim.position_upper - weights.position_margin
         self.collision_scale = 1.0  # raised by the solver when a converged plan still collides
-        self.substeps = max(1, int(weights.collision_substeps))
+        self.substeps = self.default_substeps(problem, weights)
         self.terminal_scale = 1.0  # raised by the solver when a converged plan misses the goal
+
+    @staticmethod
+    def default_substeps(problem: Problem, weights: CostWeights) -> int:
+        """Collision samples per step: enough that a capsule moving a typical 0.1 m per step
+        cannot skip over the thinnest thing in the cell (capsules, obstacles) between samples."""
+        if weights.collision_substeps is not None:
+            return max(1, int(weights.collision_substeps))
+        sizes = [2 * c.radius for c in problem.robot.capsules]
+        for o in problem.obstacles:
+            if o.type == "box":
+                sizes.append(float(np.min(o.size)))
+            elif o.type == "sphere":
+                sizes.append(2 * float(o.radius))
+            else:
+                sizes.append(min(2 * float(o.radius), float(o.length)))
+        return int(np.clip(np.ceil(0.1 / min(sizes)), 1, 4))
 
     def evaluate(self, X: np.ndarray, U: np.ndarray, derivatives: bool = True) -> CostEvaluation:
         w, dt, N = self.w, self.dt, self.n

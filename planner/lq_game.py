@@ -93,21 +93,27 @@ def solve_lq_game(game: LQGame) -> LQStrategy:
             sol = np.linalg.lstsq(S.reshape(nm, nm), rhs, rcond=None)[0]
         P, alpha = sol[:, :n], sol[:, n:]
         P_out[t], a_out[t] = P, alpha[:, 0]
-        F = A - B @ P
-        beta = -(B @ alpha)  # (n, 1)
+        # Closed loop [F | beta] in one matrix, so F'Z_i F and F'Z_i beta come from one product.
+        Fb = np.concatenate([A, np.zeros((n, 1))], axis=1) - B @ sol
+        F = Fb[:, :n]
+        Ft = F.T
+        M = Ft @ (Z @ Fb)  # (N, n, n+1): [F'Z_i F | F'Z_i beta]
         Pb, ab = P.reshape(N, m, n), alpha.reshape(N, m, 1)
         PbT = Pb.transpose(0, 2, 1)
         if own_only:
-            cross_Z = PbT @ (R_own[t] @ Pb)
-            cross_z = PbT @ (R_own[t] @ ab - r_own[t])
+            # [P_i'R_ii P_i | P_i'(R_ii alpha_i - r_ii)] in one product
+            RPa = R_own[t] @ sol.reshape(N, m, n + 1)
+            RPa[..., n:] -= r_own[t]
+            cross = PbT @ RPa
         else:
             # sum_j P_j' R_ij P_j and sum_j P_j'(R_ij alpha_j - r_ij) for every player i
             R_t = game.R[t]
-            cross_Z = np.einsum("jam,ijan->imn", Pb, np.einsum("ijab,jbn->ijan", R_t, Pb))
-            cross_z = np.einsum("jam,ija->im", Pb,
-                                np.einsum("ijab,jb->ija", R_t, ab[..., 0]) - game.r[t])[..., None]
-        Ft = F.T
-        zeta = Ft @ (zeta + Z @ beta) + l_col[t] + cross_z
-        Z = Ft @ (Z @ F) + game.Q[t] + cross_Z
-        Z = 0.5 * (Z + Z.transpose(0, 2, 1))
+            cross = np.concatenate([
+                np.einsum("jam,ijan->imn", Pb, np.einsum("ijab,jbn->ijan", R_t, Pb)),
+                np.einsum("jam,ija->im", Pb, np.einsum("ijab,jb->ija", R_t, ab[..., 0])
+                          - game.r[t])[..., None]], axis=2)
+        zeta = Ft @ zeta + M[..., n:] + l_col[t] + cross[..., n:]
+        Z = M[..., :n] + game.Q[t] + cross[..., :n]
+        if t % 10 == 0:  # symmetric in exact arithmetic; trim the rounding drift now and then
+            Z = 0.5 * (Z + Z.transpose(0, 2, 1))
     return LQStrategy(P_out, a_out, Z, zeta[..., 0])

@@ -220,7 +220,7 @@ class ILQGameSolver:
         p, o = self.problem, self.options
         N = p.n_arms
         self.cost.collision_scale = self.cost.terminal_scale = 1.0
-        self.cost.substeps = max(1, int(o.weights.collision_substeps))
+        self.cost.substeps = GameCost.default_substeps(p, o.weights)
         x0 = join_state(np.array([a.start for a in p.arms]), np.zeros((N, DOF)))
         X = rollout_open_loop(x0, U, p.dt, N)
         ev = self._evaluate(X, U)
