@@ -184,6 +184,7 @@ class CellCollision:
         self._request = coal.DistanceRequest()
         self._request.gjk_tolerance = 1e-9  # default 1e-6 leaves ~1e-3 relative gradient error
         self._result = coal.DistanceResult()
+        self.arm_names = [a.name for a in problem.arms]
         self.env_names = (["floor"] + self.static_names
                           + [o.type for o in self.coal_obstacles])
 
@@ -398,29 +399,34 @@ class CellCollision:
         return d
 
     # ----------------------------------------------------------------------------------------
-    def describe_worst(self, dist: CellDistances, knot: int) -> str:
-        """Human-readable closest pair at one knot (for error messages)."""
-        best = (np.inf, "")
-        cm = len(self.moving)
-        n_env = dist.env.d.shape[-1] // max(cm, 1)
-        for a in range(self.n_arms):
-            ds = dist.self_.d[knot, a]
-            if ds.size and ds.min() < best[0]:
-                k = int(ds.argmin())
-                i, j = self.self_pairs[k]
-                best = (ds[k], f"self-collision {self.capsule_names[i]} vs {self.capsule_names[j]}")
-            de = dist.env.d[knot, a]
-            if de.size and de.min() < best[0]:
-                k = int(de.argmin())
-                best = (de[k], f"{self.capsule_names[self.moving[k // n_env]]} vs "
-                               f"{self.env_names[k % n_env]}")
-        for p, (a, b) in enumerate(self.arm_pairs):
-            di = dist.inter.d[knot, p]
-            if di.size and di.min() < best[0]:
-                k = int(di.argmin())
-                i, j = self.inter_caps[k]
-                best = (di[k], f"{self.capsule_names[i]} vs arm {b} {self.capsule_names[j]}")
-        return f"{best[1]} (distance {best[0]:.3f} m)"
+    def describe_entry(self, group: str, g: int, k: int) -> str:
+        """Human-readable name of pair k of arm (or arm pair, for ``inter``) g of a group."""
+        arm_names = self.arm_names
+        if group == "self":
+            i, j = self.self_pairs[k]
+            return f"self-collision {arm_names[g]}/{self.capsule_names[i]} vs {arm_names[g]}/{self.capsule_names[j]}"
+        if group == "inter":
+            a, b = self.arm_pairs[g]
+            i, j = self.inter_caps[k]
+            return f"{arm_names[a]}/{self.capsule_names[i]} vs {arm_names[b]}/{self.capsule_names[j]}"
+        n_other = len(self.env_others)
+        return (f"{arm_names[g]}/{self.capsule_names[self.moving[k // n_other]]} vs "
+                f"{self.env_names[k % n_other]}")
+
+    def worst_entry(self, dist: CellDistances, index: int) -> tuple[str, int, int, float]:
+        """(group, g, k, distance) of the closest pair at configuration ``index``."""
+        best = ("", 0, 0, np.inf)
+        for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
+            d = pd.d[index]
+            if d.size and d.min() < best[3]:
+                g, k = np.unravel_index(int(d.argmin()), d.shape)
+                best = (group, int(g), int(k), float(d[g, k]))
+        return best
+
+    def describe_worst(self, dist: CellDistances, index: int) -> str:
+        """Human-readable closest pair at one configuration (for error messages)."""
+        group, g, k, d = self.worst_entry(dist, index)
+        return f"{self.describe_entry(group, g, k)} (distance {d:.3f} m)"
 
     def worst_arm(self, dist: CellDistances, knot: int) -> list[int]:
         """Arms involved in a contact (distance < 0) at one knot."""

@@ -41,11 +41,12 @@ class ValidationReport:
     max_final_speed: float  # rad/s
     issues: list[str] = field(default_factory=list)
     substep_samples: int = 0  # (pair, sub-step) distances measured
+    collision_group: str = ""  # "self", "inter" or "env" for the first contact found
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in (
             "valid", "collision_free", "within_limits", "at_goal", "at_rest", "min_distance",
-            "max_goal_error", "max_final_speed", "issues", "substep_samples")}
+            "max_goal_error", "max_final_speed", "issues", "substep_samples", "collision_group")}
 
 
 def _per_config_minimum(dist) -> np.ndarray:
@@ -168,10 +169,11 @@ class CellValidator:
             ca, cb = cell.inter_caps[:, 0], cell.inter_caps[:, 1]
             groups.append(("inter", dist.inter.d, move[:, ia][:, :, ca] + move[:, ib][:, :, cb]))
         min_d = float(dist.minimum())
-        hit: tuple[float, str] | None = None
+        hit: tuple[float, str, str] | None = None  # (time, description, group)
         if min_d < self.clearance:
             k = int(_per_config_minimum(dist).argmin())
-            hit = (k * dt, cell.describe_worst(dist, k))
+            group, g, kk, _ = cell.worst_entry(dist, k)
+            hit = (k * dt, cell.describe_worst(dist, k), group)
         # The (step, pair) entries not proven clear, and per step the largest motion among them.
         flagged = {}
         need = np.zeros(q.shape[0] - 1)
@@ -199,24 +201,24 @@ class CellValidator:
                 count = per_step[t]
                 rows = np.repeat(first_row[t], count) + (
                     np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
-                d = cell.distances_at(axes, name, rows, np.repeat(g, count), np.repeat(k, count))
+                g_rows, k_rows = np.repeat(g, count), np.repeat(k, count)
+                d = cell.distances_at(axes, name, rows, g_rows, k_rows)
                 samples += len(d)
-                j = int(d.argmin())
-                if d[j] < min_d:
-                    min_d = float(d[j])
+                min_d = min(min_d, float(d.min()))
                 bad = np.nonzero(d < self.clearance)[0]
                 if len(bad):
-                    first = bad[np.argmin(rows[bad])]
-                    when = (t_idx[rows[first]] + frac[rows[first]]) * dt
+                    e = bad[np.argmin(rows[bad])]  # earliest contact of this group
+                    when = (t_idx[rows[e]] + frac[rows[e]]) * dt
                     if hit is None or when < hit[0]:
-                        hit = (when, f"{name} pair {int(np.repeat(k, count)[first])} of "
-                                     f"{'arm pair' if name == 'inter' else 'arm'} "
-                                     f"{int(np.repeat(g, count)[first])}: {d[first]:.4f} m")
+                        where = cell.describe_entry(name, int(g_rows[e]), int(k_rows[e]))
+                        hit = (when, f"{where} (distance {d[e]:.3f} m)", name)
         collision_free = hit is None
+        group = hit[2] if hit is not None else ""
         if hit is not None:
             issues.append(f"collision at t = {hit[0]:.3f} s: {hit[1]} (clearance {self.clearance} m)")
         return ValidationReport(
             valid=collision_free and within and at_goal and at_rest,
             collision_free=collision_free, within_limits=within, at_goal=at_goal,
             at_rest=at_rest, min_distance=min_d, max_goal_error=goal_err,
-            max_final_speed=final_speed, issues=issues, substep_samples=samples)
+            max_final_speed=final_speed, issues=issues, substep_samples=samples,
+            collision_group=group)
