@@ -439,7 +439,9 @@ def cmd_bench(args) -> int:
 # ---------------------------------------------------------------------------------------------
 # dispatch
 
-SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench]
+from .cli_motion import add_execute, add_run, add_sim  # noqa: E402 - light: imports lazily
+
+SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,6 +32,7 @@ class Plan:
     message: str = ""
     costs: list[float] = field(default_factory=list)
     validation: dict[str, Any] = field(default_factory=dict)
+    goal: np.ndarray | None = None  # (N, 6) the problem's goals (the last knot is within tolerance)
 
     @property
     def steps(self) -> int:
@@ -56,8 +57,9 @@ class Plan:
             "success": bool(self.success),
             "iterations": int(self.iterations),
             "planning_time_s": float(self.planning_time_s),
-            "arms": [{"name": name, "q": self.q[:, a].tolist(), "qd": self.qd[:, a].tolist(),
-                      "qdd": self.qdd[:, a].tolist()}
+            "arms": [dict({"name": name, "q": self.q[:, a].tolist(), "qd": self.qd[:, a].tolist(),
+                           "qdd": self.qdd[:, a].tolist()},
+                          **({"goal": self.goal[a].tolist()} if self.goal is not None else {}))
                      for a, name in enumerate(self.arm_names)],
             "route": self.route,
             "converged": bool(self.converged),
@@ -86,6 +88,8 @@ class Plan:
             names = tuple(str(a["name"]) for a in arms)
             q = np.stack([np.asarray(a["q"], dtype=float) for a in arms], axis=1)
             qd = np.stack([np.asarray(a["qd"], dtype=float) for a in arms], axis=1)
+            goal = (np.array([np.asarray(a["goal"], dtype=float) for a in arms])
+                    if all("goal" in a for a in arms) else None)
             if all("qdd" in a for a in arms):
                 qdd = np.stack([np.asarray(a["qdd"], dtype=float) for a in arms], axis=1)
             else:  # plans from other tools: accelerations implied by the velocity knots
@@ -98,13 +102,15 @@ class Plan:
             raise ValueError("plan contains NaN or infinite values")
         if not dt > 0:
             raise ValueError("plan dt must be positive")
+        if goal is not None and (goal.shape != q.shape[1:] or not np.all(np.isfinite(goal))):
+            raise ValueError(f"plan goal has shape {goal.shape}, expected {q.shape[1:]}")
         return cls(problem=str(data.get("problem", "")), dt=dt, arm_names=names, q=q, qd=qd,
                    qdd=qdd, success=bool(data.get("success", False)),
                    iterations=int(data.get("iterations", 0)),
                    planning_time_s=float(data.get("planning_time_s", 0.0)),
                    route=str(data.get("route", "ilq")), converged=bool(data.get("converged", False)),
                    message=str(data.get("message", "")), costs=list(data.get("costs", [])),
-                   validation=dict(data.get("validation", {})))
+                   validation=dict(data.get("validation", {})), goal=goal)
 
     @classmethod
     def load(cls, path: str | Path) -> "Plan":

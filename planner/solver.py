@@ -212,7 +212,8 @@ class ILQGameSolver:
             iterations=budget.used, planning_time_s=elapsed, route=f"ilq:{best.init}",
             converged=best.converged,
             message=message if report.valid else f"{message}: {'; '.join(report.issues)}",
-            costs=ev.costs.tolist(), validation=report.to_dict())
+            costs=ev.costs.tolist(), validation=report.to_dict(),
+            goal=np.array([a.goal for a in p.arms]))
 
     def _attempt(self, U: np.ndarray, budget: "_Budget",
                  on_iteration: Callable[[IterationRecord], None] | None,

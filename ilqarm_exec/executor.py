@@ -1,0 +1,417 @@
+"""Streams a checked plan to the cell's adapters over Zenoh on one clock, and stops safely.
+
+One loop at the control rate (500 Hz by default) samples the plan's Ruckig interpolation of
+every arm for the same instant and publishes all arms' commands together. Each tick it checks
+the monitors: path tolerance (commanded vs measured, per joint), a fault reported by any
+adapter, an adapter's liveliness token disappearing or its state stream going silent, and
+cancellation (SIGINT or ``cancel()``). On any of them every arm gets a synchronized
+jerk-limited stop from its last commanded state (decelerate-on-cancel, like ros2_control's
+JTC) and the result says why. After the plan, a final approach brings every arm exactly onto
+its goal at rest, then the executor waits (goal time tolerance) for the measured state to settle
+within the goal tolerance.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from hw_adapters import protocol, zenoh_session
+from hw_adapters.protocol import (AdapterStatus, ControlCode, ControlRequest, JointCommand,
+                                  JointStateReport, ProtocolError)
+from planner.plan import Plan
+from planner.robot import ArmLimits
+
+from .check import CheckReport, PlanRejected, check_start, retime as retime_plan
+from .interpolate import PlanInterpolator, final_approach, stop_trajectory
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    rate_hz: float = 500.0  # UR e-Series control rate; 125 for CB-series
+    path_tolerance: float = 0.2  # rad, |commanded - measured| on any joint while moving
+    goal_tolerance: float = 0.01  # rad, every joint at the end
+    goal_speed_tolerance: float = 0.01  # rad/s, "at rest" at the end
+    goal_time_tolerance: float = 2.0  # s after the final approach to settle within tolerance
+    start_tolerance: float = 0.01  # rad, plan start vs measured state
+    state_timeout: float = 0.1  # s without a state report from an arm: abort
+    ready_timeout: float = 10.0  # s to wait for every adapter's liveliness and first state
+    start_delay: float = 0.02  # s between the last check and the first command
+    retime: bool = False  # slow a plan that fails the Ruckig check down until it passes
+
+
+@dataclass
+class Event:
+    t_ns: int  # time.monotonic_ns()
+    kind: str  # start, abort, fault, lost, cancel, approach, finish, reject, ...
+    detail: str = ""
+    arm: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t_ns": self.t_ns, "kind": self.kind, "detail": self.detail, "arm": self.arm}
+
+
+@dataclass
+class ExecutionResult:
+    outcome: str  # "succeeded" | "aborted" | "rejected"
+    reason: str
+    arm_names: tuple[str, ...]
+    duration_s: float = 0.0  # first command to the end of streaming
+    ticks: int = 0
+    deadline_misses: int = 0  # ticks published more than one period late
+    lateness_p50_ms: float = 0.0
+    lateness_p99_ms: float = 0.0
+    latency_p50_ms: float = float("nan")  # executor publish -> adapter receive, all arms
+    latency_p99_ms: float = float("nan")
+    max_tracking_error: list[float] = field(default_factory=list)  # rad, per arm, while moving
+    final_error: list[float] = field(default_factory=list)  # rad, per arm, measured vs goal
+    check: dict[str, Any] = field(default_factory=dict)
+    retime_factor: float = 1.0
+    events: list[Event] = field(default_factory=list)
+    stop_started_ns: int = 0  # when the synchronized stop began (0: none)
+
+    @property
+    def succeeded(self) -> bool:
+        return self.outcome == "succeeded"
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {k: getattr(self, k) for k in (
+            "outcome", "reason", "duration_s", "ticks", "deadline_misses", "lateness_p50_ms",
+            "lateness_p99_ms", "latency_p50_ms", "latency_p99_ms", "max_tracking_error",
+            "final_error", "check", "retime_factor", "stop_started_ns")}
+        out["arm_names"] = list(self.arm_names)
+        out["events"] = [e.to_dict() for e in self.events]
+        return out
+
+    def summary(self) -> str:
+        lines = [f"{self.outcome}: {self.reason}"]
+        if self.ticks:
+            track = ", ".join(f"{a} {e:.4f}" for a, e in zip(self.arm_names, self.max_tracking_error))
+            final = ", ".join(f"{a} {e:.4f}" for a, e in zip(self.arm_names, self.final_error))
+            lines += [
+                f"  duration {self.duration_s:.2f} s, {self.ticks} ticks, {self.deadline_misses} "
+                f"deadline misses ({100.0 * self.deadline_misses / max(self.ticks, 1):.3f} %), "
+                f"lateness p50 {self.lateness_p50_ms:.3f} ms p99 {self.lateness_p99_ms:.3f} ms",
+                f"  command latency p50 {self.latency_p50_ms:.3f} ms p99 {self.latency_p99_ms:.3f} ms",
+                f"  max tracking error (rad): {track}",
+                f"  final error (rad): {final}"]
+        return "\n".join(lines)
+
+
+class ExecutionObserver(Protocol):
+    """What a recorder sees; called from the control loop, so implementations must not block."""
+
+    def on_event(self, event: Event) -> None: ...
+
+    def on_command(self, t_ns: int, phase: str, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None: ...
+
+    def on_state(self, report: JointStateReport, recv_ns: int) -> None: ...
+
+
+class CellLink:
+    """The executor's end of the wire: command publishers, state and liveliness subscribers."""
+
+    def __init__(self, session, cell: str, arm_names: Sequence[str],
+                 observer: ExecutionObserver | None = None):
+        self.session, self.cell = session, cell
+        self.arm_names = tuple(arm_names)
+        self.index = {a: i for i, a in enumerate(self.arm_names)}
+        self.observer = observer
+        self._lock = threading.Lock()
+        self.latest: dict[str, tuple[JointStateReport, int]] = {}
+        self.alive: dict[str, bool] = {a: False for a in self.arm_names}
+        self.lost_ns: dict[str, int] = {}
+        self.received = protocol.ReceiveStats()
+        self.latencies_ns: deque[int] = deque(maxlen=200_000)
+        self._last_cmd_seq: dict[str, int] = {}
+        self.seq = 0
+        self.publishers = {a: zenoh_session.declare_command_publisher(session, cell, a)
+                           for a in self.arm_names}
+        self._state_sub = zenoh_session.declare_state_subscriber(session, cell, None, self._on_state)
+        self._alive_sub = zenoh_session.declare_alive_subscriber(session, cell, self._on_alive)
+
+    # callbacks run on Zenoh's threads
+    def _on_state(self, payload: bytes, recv_ns: int, key: str) -> None:
+        try:
+            report = protocol.decode_as(payload, JointStateReport)
+        except ProtocolError as exc:
+            self.received.drop(exc.reason, str(exc))
+            return
+        if report.arm not in self.index:
+            return
+        self.received.accept()
+        with self._lock:
+            self.latest[report.arm] = (report, recv_ns)
+            if report.cmd_seq and report.cmd_seq != self._last_cmd_seq.get(report.arm):
+                self._last_cmd_seq[report.arm] = report.cmd_seq
+                self.latencies_ns.append(report.cmd_recv_ns - report.cmd_stamp_ns)
+        if self.observer is not None:
+            self.observer.on_state(report, recv_ns)
+
+    def _on_alive(self, arm: str, alive: bool, t_ns: int) -> None:
+        if arm not in self.index:
+            return
+        with self._lock:
+            self.alive[arm] = alive
+            if not alive:
+                self.lost_ns[arm] = t_ns
+            else:
+                self.lost_ns.pop(arm, None)
+
+    # executor side
+    def states(self) -> dict[str, tuple[JointStateReport, int]]:
+        with self._lock:
+            return dict(self.latest)
+
+    def wait_ready(self, timeout: float) -> str | None:
+        """None when every arm is alive and has reported a state; else what is missing."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                missing = [a for a in self.arm_names if not self.alive[a] or a not in self.latest]
+            if not missing:
+                return None
+            if time.monotonic() > deadline:
+                return f"no adapter for {', '.join(missing)} (no liveliness token or state within {timeout:g} s)"
+            time.sleep(0.01)
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray]:
+        states = self.states()
+        q = np.array([states[a][0].q for a in self.arm_names])
+        qd = np.array([states[a][0].qd for a in self.arm_names])
+        return q, qd
+
+    def send(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> int:
+        """Publish every arm's command for the same instant; returns the stamp (monotonic ns)."""
+        self.seq += 1
+        stamp = time.monotonic_ns()
+        for a, arm in enumerate(self.arm_names):
+            msg = JointCommand(arm, self.seq, stamp, q[a], qd[a], qdd[a])
+            self.publishers[arm].put(msg.encode())
+        return stamp
+
+    def control(self, code: ControlCode, arms: Sequence[str] | None = None) -> None:
+        self.seq += 1
+        stamp = time.monotonic_ns()
+        for arm in arms or self.arm_names:
+            self.publishers[arm].put(ControlRequest(arm, self.seq, stamp, code).encode())
+
+    def latency_percentiles_ms(self) -> tuple[float, float]:
+        with self._lock:
+            lat = np.array(self.latencies_ns, dtype=float)
+        if lat.size == 0:
+            return float("nan"), float("nan")
+        return float(np.percentile(lat, 50)) / 1e6, float(np.percentile(lat, 99)) / 1e6
+
+    def close(self) -> None:
+        for sub in (self._state_sub, self._alive_sub):
+            try:
+                sub.undeclare()
+            except Exception:  # already closed with the session
+                pass
+        for pub in self.publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+
+
+def _sleep_until(target: float) -> None:
+    # sleep most of the way, then spin: time.sleep overshoots by ~0.1 ms on Linux
+    remaining = target - time.perf_counter()
+    if remaining > 4e-4:
+        time.sleep(remaining - 3e-4)
+    while time.perf_counter() < target:
+        pass
+
+
+class Executor:
+    """Executes plans on the arms behind one ``CellLink``."""
+
+    def __init__(self, link: CellLink, limits: ArmLimits | Sequence[ArmLimits],
+                 config: ExecutorConfig | None = None, observer: ExecutionObserver | None = None):
+        self.link = link
+        self.limits = limits
+        self.config = config or ExecutorConfig()
+        self.observer = observer
+        self._cancel = threading.Event()
+        self._cancel_reason = ""
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Request a synchronized stop of the running motion (thread- and signal-safe)."""
+        self._cancel_reason = reason
+        self._cancel.set()
+
+    def _event(self, result: ExecutionResult, kind: str, detail: str = "", arm: str = "") -> Event:
+        event = Event(time.monotonic_ns(), kind, detail, arm)
+        result.events.append(event)
+        if self.observer is not None:
+            self.observer.on_event(event)
+        return event
+
+    def _reject(self, result: ExecutionResult, reason: str, report: CheckReport | None = None):
+        result.outcome, result.reason = "rejected", reason
+        if report is not None:
+            result.check = report.to_dict()
+        self._event(result, "reject", reason)
+        return result
+
+    def execute(self, plan: Plan, goal: np.ndarray | None = None) -> ExecutionResult:
+        """Check ``plan`` against the limits and the measured state, then stream it."""
+        cfg, link = self.config, self.link
+        names = tuple(plan.arm_names)
+        result = ExecutionResult("rejected", "", names)
+        if names != link.arm_names:
+            return self._reject(result, f"plan arms {list(names)} are not the cell's {list(link.arm_names)}")
+        self._cancel.clear()
+        missing = link.wait_ready(cfg.ready_timeout)
+        if missing:
+            return self._reject(result, missing)
+        states = link.states()
+        for arm in names:
+            report = states[arm][0]
+            if report.status in (AdapterStatus.FAULT, AdapterStatus.STOPPED):
+                link.control(ControlCode.RESET, [arm])
+        if any(states[a][0].status in (AdapterStatus.FAULT, AdapterStatus.STOPPED) for a in names):
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                states = link.states()
+                if all(states[a][0].status in (AdapterStatus.IDLE, AdapterStatus.OK) for a in names):
+                    break
+                time.sleep(0.01)
+            else:
+                bad = [f"{a} {states[a][0].status.name} {states[a][0].message}" for a in names
+                       if states[a][0].status not in (AdapterStatus.IDLE, AdapterStatus.OK)]
+                return self._reject(result, f"adapters not ready: {'; '.join(bad)}")
+        try:
+            interp = PlanInterpolator(plan, self.limits, cfg.rate_hz)
+        except PlanRejected as exc:
+            if not cfg.retime:
+                return self._reject(result, f"plan violates the limits: {exc.report.summary()}", exc.report)
+            try:
+                plan = retime_plan(plan, self.limits)
+            except PlanRejected as exc2:
+                return self._reject(result, f"plan cannot be retimed: {exc2.report.summary()}", exc2.report)
+            result.retime_factor = float(plan.validation.get("retime", {}).get("factor", 1.0))
+            interp = PlanInterpolator(plan, self.limits, cfg.rate_hz)
+        q_meas, _ = link.measured()
+        start = check_start(plan, q_meas, cfg.start_tolerance)
+        if not start.ok:
+            return self._reject(result, f"plan does not start at the measured state: {start.summary()}", start)
+        goal_q = np.asarray(goal if goal is not None else plan.q[-1], dtype=float)
+        return self._stream(plan, interp, goal_q, result)
+
+    def _stream(self, plan: Plan, interp: PlanInterpolator, goal_q: np.ndarray,
+                result: ExecutionResult) -> ExecutionResult:
+        cfg, link = self.config, self.link
+        names = link.arm_names
+        n = len(names)
+        period = 1.0 / cfg.rate_hz
+        timeout_ns = int(cfg.state_timeout * 1e9)
+        track = np.zeros(n)
+        lateness: list[float] = []
+        phase, phase_t0, traj = "plan", 0.0, None
+        abort_reason = ""
+        settle_deadline = None
+        cmd = interp.sample(0.0)
+        self._event(result, "start", f"{plan.problem}: {interp.duration:.2f} s at {cfg.rate_hz:g} Hz")
+        t0 = time.perf_counter() + cfg.start_delay
+        t0_ns = time.monotonic_ns() + int(cfg.start_delay * 1e9)
+        i = 0
+        while True:
+            target = t0 + i * period
+            _sleep_until(target)
+            late = time.perf_counter() - target
+            if late > period:  # fell behind: count the missed ticks and skip to now
+                skipped = int(late // period)
+                result.deadline_misses += skipped
+                i += skipped
+                late -= skipped * period
+            lateness.append(late)
+            t = i * period
+            # --- what to command at t
+            if phase == "plan":
+                if t < interp.duration:
+                    cmd = interp.sample(t)
+                else:
+                    phase, phase_t0 = "approach", t
+                    traj = final_approach(*interp.sample(interp.duration), goal_q, self.limits, names)
+                    self._event(result, "approach", f"{traj.duration:.3f} s onto the goal")
+            if phase in ("approach", "stopping"):
+                cmd = traj.sample(t - phase_t0)
+                if t - phase_t0 >= traj.duration:
+                    if phase == "stopping":
+                        break
+                    phase, settle_deadline = "settle", t + cfg.goal_time_tolerance
+            link.send(*cmd)
+            if self.observer is not None:
+                self.observer.on_command(time.monotonic_ns(), phase, *cmd)
+            result.ticks += 1
+            i += 1
+            # --- monitors
+            if phase != "stopping":
+                now_ns = time.monotonic_ns()
+                states = link.states()
+                reason = ""
+                if self._cancel.is_set():
+                    reason = f"cancelled ({self._cancel_reason})"
+                for a, arm in enumerate(names):
+                    if reason:
+                        break
+                    if not link.alive.get(arm, False):
+                        reason = f"adapter of {arm} lost (liveliness)"
+                        break
+                    report, recv_ns = states[arm]
+                    if report.status == AdapterStatus.FAULT:
+                        reason = f"{arm} fault {report.fault.name}: {report.message}"
+                    elif report.status in (AdapterStatus.STOPPING, AdapterStatus.STOPPED):
+                        reason = f"{arm} adapter stopped ({report.status.name}: {report.message})"
+                    elif now_ns - recv_ns > timeout_ns and now_ns - t0_ns > timeout_ns:
+                        reason = f"no state from {arm} for {(now_ns - recv_ns) / 1e6:.0f} ms"
+                    else:
+                        err = float(np.max(np.abs(np.asarray(report.q) - cmd[0][a])))
+                        if phase != "settle":
+                            track[a] = max(track[a], err)
+                        if err > cfg.path_tolerance and phase != "settle":
+                            reason = (f"{arm} path tolerance: {err:.3f} rad from the command "
+                                      f"(tolerance {cfg.path_tolerance})")
+                if reason:
+                    abort_reason = reason
+                    kind = "cancel" if self._cancel.is_set() else "abort"
+                    self._event(result, kind, reason)
+                    phase, phase_t0 = "stopping", t
+                    traj = stop_trajectory(*cmd, self.limits, names)
+                    result.stop_started_ns = time.monotonic_ns()
+                    continue
+                if phase == "settle":
+                    q_meas = np.array([states[arm][0].q for arm in names])
+                    qd_meas = np.array([states[arm][0].qd for arm in names])
+                    err = np.max(np.abs(q_meas - goal_q), axis=1)
+                    if np.all(err <= cfg.goal_tolerance) and np.all(np.abs(qd_meas) <= cfg.goal_speed_tolerance):
+                        break
+                    if t >= settle_deadline:
+                        abort_reason = (f"goal not reached within {cfg.goal_time_tolerance} s: "
+                                        f"errors {', '.join(f'{e:.4f}' for e in err)} rad")
+                        self._event(result, "abort", abort_reason)
+                        break
+        link.control(ControlCode.HOLD)  # end of the stream: adapters hold still, watchdog off
+        result.duration_s = time.perf_counter() - t0
+        states = link.states()
+        q_meas = np.array([states[arm][0].q for arm in names])
+        result.final_error = np.max(np.abs(q_meas - goal_q), axis=1).tolist()
+        result.max_tracking_error = track.tolist()
+        lat = np.array(lateness)
+        result.lateness_p50_ms = float(np.percentile(lat, 50) * 1e3)
+        result.lateness_p99_ms = float(np.percentile(lat, 99) * 1e3)
+        result.latency_p50_ms, result.latency_p99_ms = link.latency_percentiles_ms()
+        if abort_reason:
+            result.outcome, result.reason = "aborted", abort_reason
+        else:
+            result.outcome, result.reason = "succeeded", "every arm at its goal, at rest"
+        self._event(result, "finish", f"{result.outcome}: {result.reason}")
+        return result

@@ -1,0 +1,98 @@
+"""Plan, check and execute on a cell: what ``ilqarm sim`` / ``execute`` / ``run`` do.
+
+The executor's Zenoh session listens (``configs/zenoh/executor.json5``, tcp/127.0.0.1:7447 by
+default) and adapter nodes connect to it. ``run`` starts its own PyBullet cell as a separate
+process (``python -m hw_adapters.node``) on a free loopback port unless told to use adapters that
+are already running.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+from hw_adapters import zenoh_session
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CELL = ROOT / "configs" / "cells" / "dual_ur5e.toml"
+DEFAULT_PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
+SIM_CELL_NAME = "sim"  # key namespace of a cell that ``run`` starts itself from a problem
+
+
+@dataclass
+class EmbeddedCell:
+    """A PyBullet cell in its own process, connected to the executor's port."""
+
+    process: subprocess.Popen
+    cell_name: str
+    port: int
+
+    def stop(self, timeout: float = 5.0) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                return self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        return self.process.wait()
+
+
+def node_command(*, problem: Path | None, cell: Path | None, cell_name: str, port: int,
+                 extra: Sequence[str] = ()) -> list[str]:
+    cmd = [sys.executable, "-m", "hw_adapters.node", "--cell-name", cell_name,
+           "--connect", zenoh_session.loopback_endpoint(port), "--log-level", "WARNING"]
+    if cell is not None:
+        cmd += ["--cell", str(cell)]
+    if problem is not None:
+        cmd += ["--problem", str(problem)]
+    return cmd + list(extra)
+
+
+@contextmanager
+def embedded_cell(*, problem: Path | None, cell: Path | None, cell_name: str,
+                  port: int) -> Iterator[EmbeddedCell]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    process = subprocess.Popen(node_command(problem=problem, cell=cell, cell_name=cell_name, port=port),
+                               env=env, stdin=subprocess.DEVNULL)
+    sim = EmbeddedCell(process, cell_name, port)
+    try:
+        yield sim
+    finally:
+        sim.stop()
+
+
+@contextmanager
+def executor_link(cell_name: str, arm_names: Sequence[str], port: int | None = None,
+                  config: Path | None = None, observer=None):
+    """An executor-side Zenoh session listening on ``port`` and a ``CellLink`` on it."""
+    from .executor import CellLink
+
+    overrides = {"port": port} if port is not None else {}
+    session = zenoh_session.open_session(config or zenoh_session.EXECUTOR_CONFIG, **overrides)
+    link = CellLink(session, cell_name, arm_names, observer)
+    try:
+        yield link
+    finally:
+        link.close()
+        session.close()
+
+
+@contextmanager
+def cancel_on_signals(executor) -> Iterator[None]:
+    """SIGINT / SIGTERM cancel the running motion (synchronized stop); restored afterwards."""
+    def handler(signum, _frame):
+        executor.cancel(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
