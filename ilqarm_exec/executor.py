@@ -13,6 +13,8 @@ within the goal tolerance.
 
 from __future__ import annotations
 
+import gc
+import sys
 import threading
 import time
 from collections import deque

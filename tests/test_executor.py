@@ -1,0 +1,286 @@
+"""The executor against real adapter processes over real Zenoh on 127.0.0.1.
+
+Adapter nodes (PyBullet) run as subprocesses; the executor runs in the test process, or as an
+`ilqarm execute` subprocess where the test must freeze it. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hw_adapters import protocol as P
+from hw_adapters import zenoh_session as zs
+from hw_adapters.protocol import AdapterStatus, FaultCode
+from ilqarm_exec.executor import CellLink, Executor, ExecutorConfig
+from planner.plan import Plan
+from planner.problem import load_problem
+from planner.solver import plan as run_planner
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
+CELL_FILE = ROOT / "configs" / "cells" / "dual_ur5e.toml"
+CELL = "dual_ur5e"
+ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.002)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def start_node(port: int, arms: str | None = None, listen: int | None = None) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "hw_adapters.node", "--cell", str(CELL_FILE), "--problem",
+           str(PROBLEM), "--connect", zs.loopback_endpoint(port), "--log-level", "WARNING"]
+    if arms:
+        cmd += ["--arms", arms]
+    if listen:
+        cmd += ["--listen", zs.loopback_endpoint(listen)]
+    return subprocess.Popen(cmd, env=ENV, stdin=subprocess.DEVNULL)
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        try:
+            os.kill(proc.pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+@pytest.fixture(scope="module")
+def cross():
+    problem = load_problem(PROBLEM)
+    result = run_planner(problem)
+    assert result.success
+    return problem, result
+
+
+class Recorder:
+    """ExecutionObserver that keeps every command (time, phase, arrays)."""
+
+    def __init__(self):
+        self.commands = []
+        self.events = []
+
+    def on_event(self, event):
+        self.events.append(event)
+
+    def on_command(self, t_ns, phase, q, qd, qdd):
+        self.commands.append((t_ns, phase, q.copy(), qd.copy()))
+
+    def on_state(self, report, recv_ns):
+        pass
+
+
+@pytest.fixture
+def executor_session():
+    port = zs.free_port()
+    session = zs.open_session(zs.EXECUTOR_CONFIG, port=port)
+    yield port, session
+    session.close()
+
+
+def test_executes_plan_to_goal(cross, executor_session):
+    problem, result = cross
+    port, session = executor_session
+    node = start_node(port)
+    try:
+        link = CellLink(session, CELL, result.arm_names)
+        res = Executor(link, problem.robot.limits).execute(result, goal=result.goal)
+        assert res.outcome == "succeeded", res.summary()
+        assert max(res.final_error) <= 0.01
+        assert res.ticks >= 2400  # 5 s at 500 Hz, one clock for both arms
+        assert res.latency_p50_ms < 5.0
+        states = link.states()
+        for arm in result.arm_names:
+            report = states[arm][0]
+            assert report.status != AdapterStatus.FAULT  # no contact in simulation
+            assert np.max(np.abs(report.qd)) < 0.01
+        link.close()
+    finally:
+        stop_process(node)
+
+
+def test_sigkill_one_adapter_stops_the_other_within_50ms(cross, executor_session):
+    problem, result = cross
+    port, session = executor_session
+    nodes = {"a0": start_node(port, "a0"), "a1": start_node(port, "a1")}
+    try:
+        recorder = Recorder()
+        link = CellLink(session, CELL, result.arm_names)
+        executor = Executor(link, problem.robot.limits, observer=recorder)
+        out = {}
+        thread = threading.Thread(target=lambda: out.setdefault("r", executor.execute(result, result.goal)))
+        thread.start()
+        wait_for(lambda: any(c[1] == "plan" for c in recorder.commands[-1:]) and
+                 len(recorder.commands) > 600, 15, "the motion to be under way")
+        killed_ns = time.monotonic_ns()
+        nodes["a1"].kill()
+        thread.join(20)
+        res = out["r"]
+        assert res.outcome == "aborted"
+        assert "a1" in res.reason and "lost" in res.reason
+        latency_ms = (res.stop_started_ns - killed_ns) / 1e6
+        print(f"SIGKILL -> synchronized stop commanded after {latency_ms:.1f} ms")
+        assert 0 < latency_ms < 50
+        # a0 was commanded to a jerk-limited stop: from the first stop command on, its speed
+        # never grows again and it ends at rest
+        stop = [c for c in recorder.commands if c[1] == "stopping"]
+        assert stop, "no stop commands"
+        speeds = [float(np.max(np.abs(c[3][0]))) for c in stop]
+        assert speeds[-1] < 1e-6
+        assert max(speeds) <= speeds[0] + 1e-3
+        wait_for(lambda: link.states()["a0"][0].at_rest, 5, "a0 at rest")
+        link.close()
+    finally:
+        for n in nodes.values():
+            stop_process(n)
+
+
+def test_sigstop_executor_watchdogs_stop_arms_within_100ms(cross, tmp_path):
+    problem, result = cross
+    plan_path = tmp_path / "plan.json"
+    result.save(plan_path)
+    port, observe_port = zs.free_port(), zs.free_port()
+    node = start_node(port, listen=observe_port)
+    executor = subprocess.Popen(
+        [sys.executable, "-m", "ilqarm_exec", "execute", str(plan_path), "--port", str(port)],
+        env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    watcher = zs.open_session(zs.ADAPTER_CONFIG, connect=[zs.loopback_endpoint(observe_port)])
+    lock = threading.Lock()
+    seen: dict[str, dict] = {a: {} for a in result.arm_names}
+
+    def on_state(payload, t, key):
+        m = P.decode(payload)
+        with lock:
+            s = seen[m.arm]
+            s["last"] = m
+            if m.status == AdapterStatus.OK and m.cmd_seq > 0:
+                s["moving"] = True
+            if m.status == AdapterStatus.FAULT and "fault_ns" not in s:
+                s["fault_ns"], s["fault"] = t, m.fault
+            if "fault_ns" in s and m.at_rest and "rest_ns" not in s:
+                s["rest_ns"] = t
+    sub = zs.declare_state_subscriber(watcher, CELL, None, on_state)
+    try:
+        wait_for(lambda: all(seen[a].get("moving") for a in seen), 20, "the motion to start")
+        time.sleep(1.0)
+        stopped_ns = time.monotonic_ns()
+        os.kill(executor.pid, signal.SIGSTOP)
+        wait_for(lambda: all("rest_ns" in seen[a] for a in seen), 5, "both arms stopped by their watchdog")
+        for arm, s in seen.items():
+            fault_ms = (s["fault_ns"] - stopped_ns) / 1e6
+            rest_ms = (s["rest_ns"] - stopped_ns) / 1e6
+            print(f"{arm}: watchdog fault {fault_ms:.1f} ms, at rest {rest_ms:.1f} ms after SIGSTOP")
+            assert s["fault"] == FaultCode.WATCHDOG
+            assert fault_ms < 100
+    finally:
+        sub.undeclare()
+        watcher.close()
+        stop_process(executor)
+        stop_process(node)
+
+
+def _violating(plan: Plan, kind: str) -> Plan:
+    q, qd, qdd = plan.q.copy(), plan.qd.copy(), plan.qdd.copy()
+    if kind == "position":
+        q[20:30, 0, 2] = 3.3  # elbow beyond +-pi
+    elif kind == "velocity":
+        qd[20, 1, 0] = 3.5  # above pi rad/s
+    elif kind == "acceleration":
+        qdd[20, 0, 1] = 6.0  # above 5 rad/s^2
+    elif kind == "jerk":
+        qdd[20, 0, 3] += 4.0  # a 4 rad/s^2 jump within one step needs more than 50 rad/s^3
+        qdd[21, 0, 3] -= 4.0
+    return replace(plan, q=q, qd=qd, qdd=qdd)
+
+
+def test_bad_plans_rejected_before_any_motion(cross, executor_session):
+    problem, result = cross
+    port, session = executor_session
+    node = start_node(port)
+    try:
+        link = CellLink(session, CELL, result.arm_names)
+        executor = Executor(link, problem.robot.limits)
+        for kind in ("position", "velocity", "acceleration", "jerk"):
+            res = executor.execute(_violating(result, kind), goal=result.goal)
+            assert res.outcome == "rejected", (kind, res.summary())
+            assert kind in json.dumps(res.check), (kind, res.reason)
+            assert res.ticks == 0
+        # start far from the measured state
+        far = replace(result, q=result.q + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.05]))
+        res = executor.execute(far, goal=result.goal)
+        assert res.outcome == "rejected" and "start" in res.reason
+        time.sleep(0.1)
+        for arm in result.arm_names:
+            report = link.states()[arm][0]
+            assert report.accepted == 0 and report.cmd_seq == 0  # not a single command applied
+        link.close()
+    finally:
+        stop_process(node)
+
+
+def test_malformed_messages_counted_and_ignored(cross, executor_session):
+    problem, result = cross
+    port, session = executor_session
+    node = start_node(port)
+    try:
+        link = CellLink(session, CELL, result.arm_names)
+        assert link.wait_ready(15) is None
+        before = link.states()["a0"][0]
+        pub = zs.declare_command_publisher(session, CELL, "a0")
+        good = P.JointCommand("a0", 1, time.monotonic_ns(), before.q).encode()
+        bad = [good[:-3],  # wrong size
+               good[:4] + bytes([99]) + good[5:],  # unknown version
+               good[:-8] + struct_nan(),  # NaN in a float field
+               b"X" * (P.MAX_MESSAGE_SIZE + 1)]  # oversized
+        for payload in bad:
+            pub.put(payload)
+        wait_for(lambda: link.states()["a0"][0].dropped >= before.dropped + len(bad), 5,
+                 "the node to count the malformed messages")
+        after = link.states()["a0"][0]
+        assert after.accepted == before.accepted
+        assert np.allclose(after.q, before.q, atol=1e-4)
+        assert after.status in (AdapterStatus.IDLE, AdapterStatus.OK)
+        pub.undeclare()
+        link.close()
+    finally:
+        stop_process(node)
+
+
+def struct_nan() -> bytes:
+    import struct
+    return struct.pack("<d", float("nan"))
+
+
+def test_ilqarm_run_cli(tmp_path):
+    """The README's main job: plan + check + execute on the embedded PyBullet cell."""
+    proc = subprocess.run([sys.executable, "-m", "ilqarm_exec", "run", "--out", str(tmp_path)],
+                          env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    execution = json.loads((tmp_path / "execution.json").read_text())
+    assert execution["outcome"] == "succeeded"
+    assert max(execution["final_error"]) <= 0.01
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert plan["success"] is True
