@@ -439,9 +439,10 @@ def cmd_bench(args) -> int:
 # ---------------------------------------------------------------------------------------------
 # dispatch
 
-from .cli_motion import add_execute, add_run, add_sim  # noqa: E402 - light: imports lazily
+from .cli_motion import add_bench_exec, add_execute, add_run, add_sim  # noqa: E402 - imports lazily
 
-SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run]
+SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run,
+                               add_bench_exec]
 
 
 def build_parser() -> argparse.ArgumentParser:

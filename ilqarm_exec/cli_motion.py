@@ -184,3 +184,65 @@ def cmd_run(args) -> int:
     with embedded_cell(problem=problem_path, cell=cell_path, cell_name=cell_name, port=port):
         print(f"started the PyBullet cell {cell_name!r} (tcp/127.0.0.1:{port})", flush=True)
         return _execute(result, result.goal, limits, cell_name, args, port)
+
+
+def add_bench_exec(subparsers) -> None:
+    p = subparsers.add_parser(
+        "bench-exec", help="benchmark execution: deadline misses, command latency, tracking error",
+        description="Plan the default problem and its reverse, then execute them back and forth "
+                    "on an embedded PyBullet cell and print the control-loop figures.")
+    p.add_argument("--runs", type=int, default=4, help="executions (alternating directions, default 4)")
+    p.add_argument("--problem", type=Path, default=None, help="problem (default: the dual-UR5e cross)")
+    _add_executor_arguments(p)
+    p.set_defaults(func=cmd_bench_exec)
+
+
+def cmd_bench_exec(args) -> int:
+    import numpy as np
+
+    from hw_adapters import zenoh_session
+    from planner.problem import load_problem, parse_problem
+    from planner.solver import plan as run_planner
+    from .executor import Executor
+    from .motion import DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell, executor_link
+
+    path = args.problem or DEFAULT_PROBLEM
+    forward = load_problem(path)
+    raw = forward.to_dict()
+    for arm in raw["arms"]:
+        arm["start"], arm["goal"] = arm["goal"], arm["start"]
+    backward = parse_problem(raw)
+    plans = [run_planner(forward), run_planner(backward)]
+    if not all(p.success for p in plans):
+        _err("the benchmark problem (or its reverse) is not solved")
+        return EXIT_UNSOLVED
+    port = args.port or zenoh_session.free_port()
+    results = []
+    with embedded_cell(problem=path, cell=None, cell_name=SIM_CELL_NAME, port=port), \
+            executor_link(SIM_CELL_NAME, plans[0].arm_names, port, args.zenoh_config) as link:
+        executor = Executor(link, forward.robot.limits, _executor_config(args))
+        for run in range(args.runs):
+            plan = plans[run % 2]
+            res = executor.execute(plan, goal=plan.goal)
+            results.append(res)
+            if res.outcome != "succeeded":
+                print(f"run {run + 1}/{args.runs}: {res.summary()}", flush=True)
+                return EXIT_ABORTED if res.outcome == "aborted" else EXIT_REJECTED
+            print(f"run {run + 1}/{args.runs}: {res.outcome}, {res.deadline_misses}/{res.ticks} "
+                  f"misses, latency p50 {res.latency_p50_ms:.3f} p99 {res.latency_p99_ms:.3f} ms, "
+                  f"max tracking {max(res.max_tracking_error):.4f} rad", flush=True)
+    ticks = sum(r.ticks for r in results)
+    misses = sum(r.deadline_misses for r in results)
+    lat50 = np.median([r.latency_p50_ms for r in results])
+    lat99 = max(r.latency_p99_ms for r in results)
+    late99 = max(r.lateness_p99_ms for r in results)
+    track = max(max(r.max_tracking_error) for r in results)
+    final = max(max(r.final_error) for r in results)
+    print(f"\n{len(results)} executions at {args.rate:g} Hz, {len(plans[0].arm_names)} arms:")
+    print(f"| deadline misses | {misses}/{ticks} ({100.0 * misses / max(ticks, 1):.3f} %) |")
+    print(f"| tick lateness p99 (worst run) | {late99:.3f} ms |")
+    print(f"| command latency executor -> adapter p50 (median run) / p99 (worst run) | "
+          f"{lat50:.3f} / {lat99:.3f} ms |")
+    print(f"| max tracking error (commanded vs measured) | {track:.4f} rad |")
+    print(f"| max final error | {final:.5f} rad |")
+    return EXIT_OK

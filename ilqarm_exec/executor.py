@@ -14,6 +14,7 @@ within the goal tolerance.
 from __future__ import annotations
 
 import gc
+import os
 import sys
 import threading
 import time
@@ -45,6 +46,7 @@ class ExecutorConfig:
     ready_timeout: float = 10.0  # s to wait for every adapter's liveliness and first state
     start_delay: float = 0.02  # s between the last check and the first command
     retime: bool = False  # slow a plan that fails the Ruckig check down until it passes
+    realtime_priority: int = 20  # SCHED_FIFO priority of the control loop when permitted; 0: off
 
 
 @dataclass
@@ -223,6 +225,26 @@ class CellLink:
                 pass
 
 
+def _realtime_priority(priority: int):
+    """Run the calling thread SCHED_FIFO at ``priority`` if allowed (root or CAP_SYS_NICE, as on
+    a robot controller PC); returns what to restore, or None when not possible / not asked."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        previous = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return previous
+    except (PermissionError, OSError):
+        return None
+
+
+def _restore_priority(previous) -> None:
+    try:
+        os.sched_setscheduler(0, previous[0], previous[1])
+    except (PermissionError, OSError):
+        pass
+
+
 def _sleep_until(target: float) -> None:
     # sleep most of the way, then spin: time.sleep overshoots by ~0.1 ms on Linux
     remaining = target - time.perf_counter()
@@ -344,17 +366,19 @@ class Executor:
                     phase, phase_t0 = "approach", t
                     traj = final_approach(*interp.sample(interp.duration), goal_q, self.limits, names)
                     self._event(result, "approach", f"{traj.duration:.3f} s onto the goal")
+            finished = False
             if phase in ("approach", "stopping"):
-                cmd = traj.sample(t - phase_t0)
-                if t - phase_t0 >= traj.duration:
-                    if phase == "stopping":
-                        break
-                    phase, settle_deadline = "settle", t + cfg.goal_time_tolerance
+                cmd = traj.sample(t - phase_t0)  # clamped: at the end, the final state at rest
+                finished = t - phase_t0 >= traj.duration
             link.send(*cmd)
             if self.observer is not None:
                 self.observer.on_command(time.monotonic_ns(), phase, *cmd)
             result.ticks += 1
             i += 1
+            if finished:
+                if phase == "stopping":
+                    break
+                phase, settle_deadline = "settle", t + cfg.goal_time_tolerance
             # --- monitors
             if phase != "stopping":
                 now_ns = time.monotonic_ns()

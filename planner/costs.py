@@ -76,7 +76,14 @@ class GameCost:
         self.goal = np.array([a.goal for a in problem.arms])  # (N, 6)
         lim = problem.robot.limits
         self.v_lim = lim.velocity * weights.velocity_fraction
-        self.a_lim = lim.acceleration * weights.acceleration_fraction
+        # Acceleration bound per step: the limit, and at the first and last step what the jerk
+        # limit can ramp from / to rest within half a step (the plan starts and ends at rest
+        # with zero acceleration, and the executor's jerk-limited interpolation must follow).
+        T = problem.steps
+        self.a_lim = np.tile(lim.acceleration * weights.acceleration_fraction, (T, 1))
+        ramp = weights.acceleration_fraction * 0.5 * lim.jerk * problem.dt
+        self.a_lim[[0, T - 1]] = np.minimum(self.a_lim[[0, T - 1]], ramp)
+        self.a_lim = self.a_lim[:, None, :]  # (T, 1, 6) broadcast over arms
         self.q_lo = lim.position_lower + weights.position_margin
         self.q_hi = lim.position_upper - weights.position_margin
         self.collision_scale = 1.0  # raised by the solver when a converged plan still collides
@@ -198,7 +205,7 @@ class GameCost:
         costs["rest"] = 0.5 * rest_w * np.sum(qd[-1] ** 2, axis=-1)
 
         # Control.
-        over_a = np.maximum(np.abs(u) - self.a_lim, 0.0)
+        over_a = np.maximum(np.abs(u) - self.a_lim[:T], 0.0)
         if w.pseudo_huber_delta:
             delta = w.pseudo_huber_delta
             root = np.sqrt(1.0 + (u / delta) ** 2)
