@@ -1,0 +1,16 @@
+"""Hardware adapters for ilqarm: one face for every arm (``base.Adapter``), behind Zenoh.
+
+Modules (import what you need; nothing heavy is imported here):
+
+* ``protocol`` -- the wire messages shared with the executor (JointCommand, JointStateReport,
+  ControlRequest, AdapterStats), their encoding and validation, key expressions, ReceiveStats.
+* ``zenoh_session`` -- sessions from ``configs/zenoh/*.json5`` and per-arm declarations.
+* ``base`` -- the Adapter face (connect / read_state / send_command / stop / disconnect), the
+  state machine, the Watchdog and the command checks.
+* ``pybullet_cell`` -- the arms of one cell in one PyBullet world (PyBulletCell, PyBulletArm).
+* ``ur_rtde_adapter`` -- a real UR5e through ur_rtde (optional extra ``ilqarm[ur]``).
+* ``cellspec`` -- arms, bases, start states and obstacles from cell / problem files.
+* ``node`` -- ``python -m hw_adapters.node``: run a cell's adapters as their own process.
+
+See docs/protocol.md.
+"""
