@@ -431,6 +431,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                        stats_rate_hz=args.stats_rate, pybullet_cell=pybullet_cell)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
+    # Zenoh's callback threads decode the commands: they must get the GIL within 0.5 ms, not
+    # CPython's default 5 ms switch interval, or every command waits behind a loop iteration.
+    sys.setswitchinterval(5e-4)
     if args.rt_priority > 0:  # the loop thread only (zenoh's threads are already running)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))

@@ -136,6 +136,9 @@ class CellLink:
         self.seq = 0
         self.publishers = {a: zenoh_session.declare_command_publisher(session, cell, a)
                            for a in self.arm_names}
+        # RESET / HOLD / STOP must never be dropped (a lost HOLD faults the watchdog)
+        self.control_publishers = {a: zenoh_session.declare_control_publisher(session, cell, a)
+                                   for a in self.arm_names}
         self._state_sub = zenoh_session.declare_state_subscriber(session, cell, None, self._on_state)
         self._alive_sub = zenoh_session.declare_alive_subscriber(session, cell, self._on_alive)
 
@@ -203,7 +206,7 @@ class CellLink:
         self.seq += 1
         stamp = time.monotonic_ns()
         for arm in arms or self.arm_names:
-            self.publishers[arm].put(ControlRequest(arm, self.seq, stamp, code).encode())
+            self.control_publishers[arm].put(ControlRequest(arm, self.seq, stamp, code).encode())
 
     def latency_percentiles_ms(self) -> tuple[float, float]:
         with self._lock:
@@ -218,7 +221,7 @@ class CellLink:
                 sub.undeclare()
             except Exception:  # already closed with the session
                 pass
-        for pub in self.publishers.values():
+        for pub in [*self.publishers.values(), *self.control_publishers.values()]:
             try:
                 pub.undeclare()
             except Exception:

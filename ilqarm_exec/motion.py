@@ -11,13 +11,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from hw_adapters import zenoh_session
+from hw_adapters import node, zenoh_session
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CELL = ROOT / "configs" / "cells" / "dual_ur5e.toml"
@@ -43,24 +42,14 @@ class EmbeddedCell:
         return self.process.wait()
 
 
-def node_command(*, problem: Path | None, cell: Path | None, cell_name: str, port: int,
-                 extra: Sequence[str] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "hw_adapters.node", "--cell-name", cell_name,
-           "--connect", zenoh_session.loopback_endpoint(port), "--log-level", "WARNING"]
-    if cell is not None:
-        cmd += ["--cell", str(cell)]
-    if problem is not None:
-        cmd += ["--problem", str(problem)]
-    return cmd + list(extra)
-
-
 @contextmanager
 def embedded_cell(*, problem: Path | None, cell: Path | None, cell_name: str,
                   port: int) -> Iterator[EmbeddedCell]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    process = subprocess.Popen(node_command(problem=problem, cell=cell, cell_name=cell_name, port=port),
-                               env=env, stdin=subprocess.DEVNULL)
+    extra = ["--cell-name", cell_name, "--log-level", "WARNING"]
+    if hasattr(os, "geteuid") and os.geteuid() == 0:
+        extra += ["--rt-priority", "10"]  # permitted: run the simulated controller's loop SCHED_FIFO
+    process = node.spawn_node(cell, problem=problem, connect=[zenoh_session.loopback_endpoint(port)],
+                              extra=extra)
     sim = EmbeddedCell(process, cell_name, port)
     try:
         yield sim
