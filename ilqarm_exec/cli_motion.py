@@ -30,6 +30,8 @@ def _add_executor_arguments(p: argparse.ArgumentParser) -> None:
                    help="time allowed after the motion to settle on the goal (default 2)")
     p.add_argument("--start-tolerance", type=float, default=None, metavar="RAD",
                    help="largest start offset from the measured state (default 0.01)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the control loop where permitted (default 20; 0: off)")
     p.add_argument("--port", type=int, default=None,
                    help="executor's Zenoh port on 127.0.0.1 (default: configs/zenoh/executor.json5)")
     p.add_argument("--zenoh-config", type=Path, default=None, help="executor's Zenoh config")
@@ -39,6 +41,8 @@ def _executor_config(args):
     from .executor import ExecutorConfig
 
     kw = {"rate_hz": args.rate, "retime": args.retime}
+    if getattr(args, "rt_priority", None) is not None:
+        kw["realtime_priority"] = args.rt_priority
     for name in ("path_tolerance", "goal_time_tolerance", "start_tolerance"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)

@@ -133,6 +133,7 @@ class CellLink:
         self.received = protocol.ReceiveStats()
         self.latencies_ns: deque[int] = deque(maxlen=200_000)
         self._last_cmd_seq: dict[str, int] = {}
+        self._inbox: deque[tuple[bytes, int]] = deque(maxlen=4096)  # raw state reports
         self.seq = 0
         self.publishers = {a: zenoh_session.declare_command_publisher(session, cell, a)
                            for a in self.arm_names}
@@ -142,23 +143,29 @@ class CellLink:
         self._state_sub = zenoh_session.declare_state_subscriber(session, cell, None, self._on_state)
         self._alive_sub = zenoh_session.declare_alive_subscriber(session, cell, self._on_alive)
 
-    # callbacks run on Zenoh's threads
+    # callbacks run on Zenoh's threads: keep them short (they hold the GIL the control loop needs)
     def _on_state(self, payload: bytes, recv_ns: int, key: str) -> None:
-        try:
-            report = protocol.decode_as(payload, JointStateReport)
-        except ProtocolError as exc:
-            self.received.drop(exc.reason, str(exc))
-            return
-        if report.arm not in self.index:
-            return
-        self.received.accept()
-        with self._lock:
+        self._inbox.append((payload, recv_ns))
+
+    def _drain(self) -> None:
+        """Decode the state reports received since the last call (on the caller's thread)."""
+        inbox = self._inbox
+        while inbox:
+            payload, recv_ns = inbox.popleft()
+            try:
+                report = protocol.decode_as(payload, JointStateReport)
+            except ProtocolError as exc:
+                self.received.drop(exc.reason, str(exc))
+                continue
+            if report.arm not in self.index:
+                continue
+            self.received.accept()
             self.latest[report.arm] = (report, recv_ns)
             if report.cmd_seq and report.cmd_seq != self._last_cmd_seq.get(report.arm):
                 self._last_cmd_seq[report.arm] = report.cmd_seq
                 self.latencies_ns.append(report.cmd_recv_ns - report.cmd_stamp_ns)
-        if self.observer is not None:
-            self.observer.on_state(report, recv_ns)
+            if self.observer is not None:
+                self.observer.on_state(report, recv_ns)
 
     def _on_alive(self, arm: str, alive: bool, t_ns: int) -> None:
         if arm not in self.index:
@@ -173,14 +180,16 @@ class CellLink:
     # executor side
     def states(self) -> dict[str, tuple[JointStateReport, int]]:
         with self._lock:
+            self._drain()
             return dict(self.latest)
 
     def wait_ready(self, timeout: float) -> str | None:
         """None when every arm is alive and has reported a state; else what is missing."""
         deadline = time.monotonic() + timeout
         while True:
+            states = self.states()
             with self._lock:
-                missing = [a for a in self.arm_names if not self.alive[a] or a not in self.latest]
+                missing = [a for a in self.arm_names if not self.alive[a] or a not in states]
             if not missing:
                 return None
             if time.monotonic() > deadline:
