@@ -217,6 +217,32 @@ def run_benchmark(instances: dict[str, Sequence[Problem]], variants: Sequence[st
     return results
 
 
+def run_planners(instances: dict[str, Sequence[Problem]], planners: Sequence[str],
+                 settings: dict[str, Any] | None = None,
+                 on_result: OnResult | None = None,
+                 on_record: OnRecord | None = None,
+                 ) -> list[InstanceResult]:
+    """Run planners from ``planner.baselines`` (``ilq``, ``rrtconnect``, ``rrtstar``, ``chomp``,
+    ``br-chomp``) on each scenario's instances -- the same instances, the same time limit
+    (``settings['time_limit']``, default 120 s) -- and judge every plan the same way
+    (``baselines.judge``: the shared validator, knot dynamics, start, time limit). The result's
+    ``variant`` is the planner name."""
+    from .baselines import get_planner, judge
+
+    settings = dict(settings or {})
+    time_limit = float(settings.setdefault("time_limit", 120.0))
+    fns = {name: get_planner(name) for name in planners}  # unknown names fail before any work
+    results: list[InstanceResult] = []
+    for scenario, problems in instances.items():
+        for name in planners:
+            def solve(problem: Problem, _options, fn=fns[name]) -> Plan:
+                return judge(problem, fn(problem, **settings), time_limit=time_limit)
+
+            results += run_variant(scenario, name, problems, PlannerOptions(), on_result, solve,
+                                   on_record)
+    return results
+
+
 def _mean(xs: list[float]) -> float:
     xs = [x for x in xs if math.isfinite(x)]
     return float(statistics.fmean(xs)) if xs else float("nan")

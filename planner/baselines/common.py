@@ -1,0 +1,241 @@
+"""What every baseline shares: batched collision checks with a margin, continuous (proven)
+edge checks, and turning a timed path into a validated ``Plan``.
+
+Edge checks (``MotionChecker.segment_clear``) are exact in the sense the validator is: a
+straight joint-space segment is accepted only when every pair's distance is *proven* to stay
+above the margin along the whole segment, not merely at samples. Along a straight segment of
+joint change dq, a point of a capsule moved by joints j moves at most sum_j R_j |dq_j|, where
+R_j bounds the distance from joint j's axis to the capsule's axis (chain lengths from the arm
+model, valid in every configuration); capsule distances (to capsules, boxes, cylinders, the
+floor) are 1-Lipschitz in that motion. So with distances d_i, d_{i+1} at two samples a fraction
+f apart and the pair's bound delta (for the whole segment), the pair is clear in between when
+(d_i + d_{i+1} - f delta) / 2 >= margin. Samples start ``target_motion`` (m) apart and intervals
+that are not proven are bisected; all samples of one round are one batched
+``CellCollision.evaluate`` call, and pairs whose bounding spheres are far apart keep that gap
+(a lower bound) instead of an exact distance -- all the proof needs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..collision import CellCollision
+from ..plan import Plan
+from ..problem import Problem
+from ..robot import DOF
+from ..solver import PlannerOptions
+from ..validate import CellValidator
+from .timing import TimedPath
+
+DEFAULT_MARGIN = 0.02  # m: baselines keep this clearance (the validator demands 0.01)
+
+
+def make_validator(problem: Problem, cell: CellCollision | None = None,
+                   options: PlannerOptions | None = None) -> CellValidator:
+    """The validator ILQ's plans go through, with the same settings (clearance, sub-steps,
+    goal and rest tolerances from ``PlannerOptions``)."""
+    o = options or PlannerOptions()
+    return CellValidator(problem, cell, clearance=o.validation_clearance,
+                         min_substeps=o.validation_substeps, goal_tolerance=o.goal_tolerance,
+                         rest_tolerance=o.rest_tolerance)
+
+
+def start_goal(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array([a.start for a in problem.arms], dtype=float),
+            np.array([a.goal for a in problem.arms], dtype=float))
+
+
+@dataclass
+class CheckStats:
+    calls: int = 0  # batched evaluate calls
+    states: int = 0  # configurations evaluated
+    seconds: float = 0.0  # inside evaluate
+    edges: int = 0
+    edges_valid: int = 0
+    single: int = 0  # single-state checks (OMPL's per-state validity callback)
+    single_seconds: float = 0.0
+
+    @property
+    def states_per_second(self) -> float:
+        return self.states / self.seconds if self.seconds > 0 else float("nan")
+
+    def to_dict(self) -> dict:
+        batched = self.seconds - self.single_seconds
+        return {"calls": self.calls, "states": self.states, "seconds": round(self.seconds, 4),
+                "states_per_second": round(self.states_per_second, 1), "edges": self.edges,
+                "edges_valid": self.edges_valid, "single_state_checks": self.single,
+                "single_state_seconds": round(self.single_seconds, 4),
+                "batched_states_per_second": round((self.states - self.single) / batched, 1)
+                if batched > 0 else None}
+
+
+def _reach_bounds(arm) -> np.ndarray:
+    """R (C, 6): bound on the distance from joint j's axis to capsule c's axis, any configuration
+    (0 where joint j does not move capsule c)."""
+    steps = [float(np.linalg.norm(arm.joint_placements[k][:3, 3])) for k in range(DOF)]
+    R = np.zeros((len(arm.capsules), DOF))
+    for c, cap in enumerate(arm.capsules):
+        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
+        for j in range(cap.joint - 1, -1, -1):
+            R[c, j] = reach
+            reach += steps[j]
+    return R
+
+
+class MotionChecker:
+    """Margin checks of configurations and proven checks of straight segments for one cell."""
+
+    def __init__(self, problem: Problem, cell: CellCollision | None = None,
+                 margin: float = DEFAULT_MARGIN, target_motion: float = 0.08,
+                 min_interval: float = 1e-4):
+        self.problem = problem
+        self.cell = cell = cell or CellCollision(problem)
+        self.margin, self.target_motion, self.min_interval = margin, target_motion, min_interval
+        self.n = problem.n_arms
+        self.stats = CheckStats()
+        R = _reach_bounds(problem.robot)
+        self.R = R
+        # self pairs: relative motion only through the joints between the two links
+        a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
+        lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
+        hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
+        cols = np.arange(DOF)[None, :]
+        between = (cols >= cell.joint[lo][:, None]) & (cols < cell.joint[hi][:, None])
+        self._self_R = R[hi] * between  # (Ks, 6)
+        self._inter_a = R[cell.inter_caps[:, 0]]  # (Ki, 6)
+        self._inter_b = R[cell.inter_caps[:, 1]]
+        n_other = len(cell.env_others)
+        self._env_R = np.repeat(R[cell.moving], n_other, axis=0)  # (Ke, 6), env entry k order
+
+    # ---------------------------------------------------------------------------------------
+    def _evaluate(self, q: np.ndarray, exact_below: float):
+        t0 = time.perf_counter()
+        dist = self.cell.evaluate(q, gradients=False, exact_below=exact_below)
+        self.stats.seconds += time.perf_counter() - t0
+        self.stats.calls += 1
+        self.stats.states += len(q)
+        return dist
+
+    @staticmethod
+    def _flat(dist) -> np.ndarray:
+        m = dist.self_.d.shape[0]
+        parts = [g.d.reshape(m, -1) for g in (dist.self_, dist.inter, dist.env) if g.d.size]
+        return np.concatenate(parts, axis=1)
+
+    def min_distance(self, q: np.ndarray, exact_below: float | None = None) -> np.ndarray:
+        """Per-configuration minimum distance (M,) of q (M, N, 6); exact below ``exact_below``
+        (default: the margin), a lower bound above it."""
+        eb = self.margin if exact_below is None else exact_below
+        return self._flat(self._evaluate(np.asarray(q, float), eb)).min(axis=1)
+
+    def valid(self, q: np.ndarray) -> np.ndarray:
+        """Whether each configuration (M, N, 6) keeps the margin."""
+        return self.min_distance(q) >= self.margin
+
+    def state_valid(self, q: np.ndarray) -> bool:
+        t0 = time.perf_counter()
+        ok = bool(self.valid(np.asarray(q, float).reshape(1, self.n, DOF))[0])
+        self.stats.single += 1
+        self.stats.single_seconds += time.perf_counter() - t0
+        return ok
+
+    def motion_bounds(self, dq: np.ndarray) -> np.ndarray:
+        """Flattened (same order as ``_flat``) bound on each pair's distance change along a
+        straight segment with joint change dq (N, 6)."""
+        cell = self.cell
+        adq = np.abs(dq)
+        parts = [adq @ self._self_R.T]  # (N, Ks)
+        if len(cell.arm_pairs):
+            ia, ib = cell.arm_pairs[:, 0], cell.arm_pairs[:, 1]
+            parts.append(adq[ia] @ self._inter_a.T + adq[ib] @ self._inter_b.T)  # (P, Ki)
+        parts.append(adq @ self._env_R.T)  # (N, Ke)
+        return np.concatenate([p.ravel() for p in parts])
+
+    def segment_clear(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the straight segment a -> b (N, 6 each) provably keeps the margin."""
+        self.stats.edges += 1
+        a, b = np.asarray(a, float).reshape(self.n, DOF), np.asarray(b, float).reshape(self.n, DOF)
+        dq = b - a
+        delta = self.motion_bounds(dq)
+        dmax = float(delta.max()) if delta.size else 0.0
+        k0 = max(1, int(np.ceil(dmax / self.target_motion)))
+        margin = self.margin
+        exact_below = margin + 0.5 * dmax / k0 + 0.01
+        fr = np.linspace(0.0, 1.0, k0 + 1)
+        # The start is measured too (its distances enter the first interval's proof).
+        d = self._flat(self._evaluate(a[None] + fr[:, None, None] * dq[None], exact_below))
+        if np.any(d.min(axis=1) < margin):
+            return False
+        # intervals (lo, hi) as index pairs into the sample arrays
+        lo_f, hi_f = fr[:-1], fr[1:]
+        lo_d, hi_d = d[:-1], d[1:]
+        while True:
+            width = hi_f - lo_f
+            proven = 0.5 * (lo_d + hi_d - width[:, None] * delta[None]) >= margin
+            open_ = ~np.all(proven, axis=1)
+            if not np.any(open_):
+                self.stats.edges_valid += 1
+                return True
+            if np.any(width[open_] < self.min_interval):
+                return False  # hugging the margin: count it as touching
+            lo_f, hi_f, lo_d, hi_d = lo_f[open_], hi_f[open_], lo_d[open_], hi_d[open_]
+            mid = 0.5 * (lo_f + hi_f)
+            dm = self._flat(self._evaluate(a[None] + mid[:, None, None] * dq[None], exact_below))
+            if np.any(dm.min(axis=1) < margin):
+                return False
+            lo_f, hi_f = np.concatenate([lo_f, mid]), np.concatenate([mid, hi_f])
+            lo_d, hi_d = np.concatenate([lo_d, dm]), np.concatenate([dm, hi_d])
+
+    def path_clear(self, waypoints: np.ndarray) -> bool:
+        """Every segment of a polyline (W, N, 6) provably keeps the margin."""
+        w = np.asarray(waypoints, float)
+        return all(self.segment_clear(w[i], w[i + 1]) for i in range(len(w) - 1))
+
+
+# -------------------------------------------------------------------------------------------
+
+@dataclass
+class Outcome:
+    """What a baseline found, before it becomes a Plan."""
+
+    timed: TimedPath | None
+    iterations: int = 0
+    message: str = ""
+    converged: bool = False
+    costs: list[float] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+
+def finish_plan(problem: Problem, route: str, outcome: Outcome, started: float,
+                time_limit: float, validator: CellValidator) -> Plan:
+    """Validate a timed path with the shared validator and wrap it as a Plan.
+
+    Without a path (the planner found nothing), the plan is the start held for the horizon,
+    marked unsuccessful (it does not reach the goal), so every baseline always returns a Plan.
+    """
+    start, goal = start_goal(problem)
+    timed = outcome.timed
+    if timed is None:
+        T = problem.steps
+        q = np.repeat(start[None], T + 1, axis=0)
+        qd, qdd = np.zeros_like(q), np.zeros((T, problem.n_arms, DOF))
+    else:
+        q, qd, qdd = timed.q, timed.qd, timed.qdd
+    report = validator.validate(q, qd, qdd)
+    elapsed = time.perf_counter() - started
+    in_time = elapsed <= time_limit
+    success = bool(timed is not None and report.valid and in_time)
+    message = outcome.message
+    if timed is not None and not report.valid:
+        message = f"{message}: {'; '.join(report.issues)}" if message else "; ".join(report.issues)
+    elif timed is not None and not in_time:
+        message = f"{message}; over the time limit ({elapsed:.2f} s > {time_limit:g} s)"
+    validation = report.to_dict()
+    validation["planner"] = outcome.extra
+    return Plan(problem=problem.name, dt=problem.dt, arm_names=tuple(a.name for a in problem.arms),
+                q=q, qd=qd, qdd=qdd, success=success, iterations=int(outcome.iterations),
+                planning_time_s=elapsed, route=route, converged=outcome.converged,
+                message=message, costs=list(outcome.costs), validation=validation, goal=goal)
