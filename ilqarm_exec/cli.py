@@ -4,6 +4,9 @@
     ilqarm plan PROBLEMS_DIR --out PLANS_DIR     plan every *.toml / *.json in a directory
     ilqarm scenarios SCENARIO --count N --seed S --out DIR
     ilqarm bench [--scenarios ...] [--count 250] [--seed 0] [--variants ...] [--out bench-out]
+    ilqarm logs list | show RUN | recover RUN     recorded runs (logs/<UTC time>-<name>/)
+    ilqarm replay RUN [--execute]                 Rerun view of a run's MCAP, or re-execute its plan
+    ilqarm bench --planners ilq,rrtconnect,rrtstar,chomp,br-chomp [--rrtstar-time 5] ...
 
 Exit codes: 0 success (every problem solved), 1 internal error, 2 bad input (a problem file or
 an argument; nothing is written for that problem), 3 not solved (the best plan found is still
@@ -40,6 +43,7 @@ PROBLEM_SUFFIXES = (".toml", ".json")
 # planner.scenarios.SCENARIOS and planner.bench.VARIANTS (a test checks they agree).
 SCENARIO_NAMES = ("ring2", "ring3", "ring4", "ring2_obs", "cell", "cell_obs")
 VARIANT_NAMES = ("full", "no_self_collision", "pseudo_huber", "running_goal")
+PLANNER_NAMES = ("ilq", "rrtconnect", "rrtstar", "chomp", "br-chomp")  # planner.baselines.PLANNERS
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,6 +172,12 @@ def add_plan(subparsers) -> None:
                    help="plan JSON file (or a directory: <stem>.json inside); for a directory "
                         "input, the output directory")
     _add_planner_arguments(p, variant=True)
+    p.add_argument("--log-dir", type=Path, default=None,
+                   help="where the run folder goes: <log dir>/<UTC time>-<name>/ with run.mcap, "
+                        "run.rrd, summary.json and plan.json; for a directory, one folder for the "
+                        "batch with one sub-folder per problem (default $ILQARM_LOG_DIR, else "
+                        "logs/ in the repository)")
+    p.add_argument("--no-record", action="store_true", help="do not record the run folder")
     p.set_defaults(func=cmd_plan)
 
 
@@ -181,8 +191,11 @@ def _summary_line(name: str, plan, out: Path) -> str:
     return line
 
 
-def _plan_one(path: Path, out: Path, options) -> int:
-    """Load, plan and save one problem; returns its exit code (prints its summary line)."""
+def _plan_one(path: Path, out: Path, options, record: tuple[Path | None, bool] | None = None) -> int:
+    """Load, plan and save one problem; returns its exit code (prints its summary line).
+
+    ``record``: (log root, batch) to record the run (see ``ilqarm_exec.recording``): a folder
+    ``<root>/<UTC time>-<name>/``, or ``<root>/<stem>/`` inside a batch folder; None: not recorded."""
     from planner.problem import ProblemError, load_problem
     from planner.solver import plan as run_planner
 
@@ -191,36 +204,66 @@ def _plan_one(path: Path, out: Path, options) -> int:
     except ProblemError as exc:
         _err(f"{path}: bad problem: {exc}")
         return EXIT_BAD_INPUT
+    recorder = None
+    if record is not None:
+        from .recording import RunRecorder, new_run_dir
+
+        root, batch = record
+        run_dir = new_run_dir(problem.name, root, root / path.stem if batch else None)
+        recorder = RunRecorder(run_dir, problem.name, "plan")
+    outcome = "error"
     try:
-        result = run_planner(problem, options)
-    except Exception as exc:  # planner bug: report, do not write anything
-        _err(f"{path}: planner error: {type(exc).__name__}: {exc}")
-        traceback.print_exc(file=sys.stderr)
-        return EXIT_ERROR
-    try:
-        result.save(out)
-    except OSError as exc:
-        _err(f"{out}: cannot write the plan: {exc.strerror or exc}")
-        return EXIT_ERROR
-    print(_summary_line(problem.name, result, out), flush=True)
-    return EXIT_OK if result.success else EXIT_UNSOLVED
+        if recorder is not None:
+            recorder.record_problem(problem, options)
+        try:
+            result = run_planner(problem, options,
+                                 on_iteration=recorder.on_iteration if recorder is not None else None)
+        except Exception as exc:  # planner bug: report, do not write anything
+            _err(f"{path}: planner error: {type(exc).__name__}: {exc}")
+            traceback.print_exc(file=sys.stderr)
+            return EXIT_ERROR
+        if recorder is not None:
+            recorder.record_plan(result)
+        try:
+            result.save(out)
+        except OSError as exc:
+            _err(f"{out}: cannot write the plan: {exc.strerror or exc}")
+            return EXIT_ERROR
+        outcome = "solved" if result.success else "not solved"
+        print(_summary_line(problem.name, result, out), flush=True)
+        if recorder is not None:
+            result.save(recorder.run_dir / "plan.json")
+        return EXIT_OK if result.success else EXIT_UNSOLVED
+    except KeyboardInterrupt:
+        outcome = "interrupted"
+        raise
+    finally:
+        if recorder is not None:
+            summary = recorder.close(outcome=outcome, extra={"plan_out": str(out)})
+            rrd = "run.rrd" if (summary.get("rrd") or {}).get("ok") else "no .rrd"
+            print(f"  recorded {summary['message_total']} messages -> {recorder.run_dir}/ "
+                  f"(run.mcap, {rrd}, summary.json, plan.json)", flush=True)
 
 
 def cmd_plan(args) -> int:
+    from .recording import sigterm_as_interrupt
+
     options, _ = _planner_options(args)
     src: Path = args.problem
-    if src.is_dir():
-        return _plan_dir(src, args.out, options)
-    if not src.exists():
-        _err(f"{src}: no such file or directory")
-        return EXIT_BAD_INPUT
-    out: Path = args.out
-    if out.is_dir() or str(args.out).endswith(("/", os.sep)):
-        out = out / f"{src.stem}.json"
-    return _plan_one(src, out, options)
+    with sigterm_as_interrupt():  # SIGTERM finalizes the recording like Ctrl-C
+        if src.is_dir():
+            return _plan_dir(src, args.out, options, args)
+        if not src.exists():
+            _err(f"{src}: no such file or directory")
+            return EXIT_BAD_INPUT
+        out: Path = args.out
+        if out.is_dir() or str(args.out).endswith(("/", os.sep)):
+            out = out / f"{src.stem}.json"
+        record = None if getattr(args, "no_record", False) else (getattr(args, "log_dir", None), False)
+        return _plan_one(src, out, options, record)
 
 
-def _plan_dir(src: Path, out_dir: Path, options) -> int:
+def _plan_dir(src: Path, out_dir: Path, options, args=None) -> int:
     files = sorted(f for f in src.iterdir()
                    if f.is_file() and f.suffix.lower() in PROBLEM_SUFFIXES)
     if not files:
@@ -230,6 +273,11 @@ def _plan_dir(src: Path, out_dir: Path, options) -> int:
         _err(f"{out_dir}: exists and is not a directory")
         return EXIT_BAD_INPUT
     out_dir.mkdir(parents=True, exist_ok=True)
+    record = None
+    if args is not None and not getattr(args, "no_record", False):
+        from .recording import new_run_dir
+
+        record = (new_run_dir(src.resolve().name, getattr(args, "log_dir", None)), True)
     codes: dict[int, int] = {}
     seen: dict[str, Path] = {}
     for f in files:
@@ -239,12 +287,13 @@ def _plan_dir(src: Path, out_dir: Path, options) -> int:
             code = EXIT_BAD_INPUT
         else:
             seen[f.stem] = f
-            code = _plan_one(f, out_dir / f"{f.stem}.json", options)
+            code = _plan_one(f, out_dir / f"{f.stem}.json", options, record)
         codes[code] = codes.get(code, 0) + 1
     n = len(files)
     print(f"{n} problem(s): {codes.get(EXIT_OK, 0)} solved, {codes.get(EXIT_UNSOLVED, 0)} not "
           f"solved, {codes.get(EXIT_BAD_INPUT, 0)} bad input, {codes.get(EXIT_ERROR, 0)} "
-          f"planner error(s); plans in {out_dir}", flush=True)
+          f"planner error(s); plans in {out_dir}"
+          + (f"; recorded in {record[0]}/" if record is not None else ""), flush=True)
     for code in (EXIT_BAD_INPUT, EXIT_ERROR, EXIT_UNSOLVED):
         if codes.get(code):
             return code
@@ -327,6 +376,14 @@ def add_bench(subparsers) -> None:
     p.add_argument("--variants", type=_csv_list(VARIANT_NAMES, "variant"),
                    default=list(VARIANT_NAMES),
                    help=f"comma-separated planner variants (default: all: {','.join(VARIANT_NAMES)})")
+    p.add_argument("--planners", type=_csv_list(PLANNER_NAMES, "planner"), default=None,
+                   help="compare planners instead of ILQ variants (the paper's Table I): "
+                        f"comma-separated from {','.join(PLANNER_NAMES)} or 'all'; every planner "
+                        "runs on the same instances with the same --time-limit and is judged by "
+                        "the same validator. Also writes baselines.md, instances.csv and "
+                        "baselines.png (SR and PT per scenario)")
+    p.add_argument("--rrtstar-time", type=_positive_float, default=5.0, metavar="SECONDS",
+                   help="RRT* planning time (anytime; the paper used 15 s; default 5)")
     p.add_argument("--out", "-o", type=Path, default=Path("bench-out"),
                    help="output directory (default bench-out/)")
     _add_planner_arguments(p, variant=False)
@@ -406,10 +463,20 @@ def cmd_bench(args) -> int:
         bar.update(index + 1, total, f"{scenario} {variant} SR {100.0 * c[1] / c[0]:.1f}%")
 
     out.mkdir(parents=True, exist_ok=True)
+    planners = getattr(args, "planners", None)
     with (out / "instances.jsonl").open("w") as jsonl:
-        results = bench.run_benchmark(
-            instances, args.variants, overrides, on_result=on_result,
-            on_record=lambda r: bench.append_jsonl(r, jsonl))
+        if planners:
+            planner_settings = {"time_limit": args.time_limit or 120.0,
+                                "rrtstar_time": args.rrtstar_time}
+            if args.max_iterations is not None:
+                planner_settings["max_iterations"] = args.max_iterations
+            results = bench.run_planners(instances, planners, planner_settings,
+                                         on_result=on_result,
+                                         on_record=lambda r: bench.append_jsonl(r, jsonl))
+        else:
+            results = bench.run_benchmark(
+                instances, args.variants, overrides, on_result=on_result,
+                on_record=lambda r: bench.append_jsonl(r, jsonl))
     bar.close()
 
     # 3. The table.
@@ -419,6 +486,9 @@ def cmd_bench(args) -> int:
     info["wall_time_s"] = round(time.perf_counter() - started, 1)
     settings = {"scenarios": args.scenarios, "variants": args.variants, "count": args.count,
                 "seed": args.seed, "line_collision": args.line_collision, **overrides}
+    if planners:
+        settings.update(planners=planners, variants=None, rrtstar_time=args.rrtstar_time,
+                        time_limit=args.time_limit or 120.0)
     header = (f"ilqarm bench: {args.count} instance(s) per scenario, seed {args.seed}, "
               f"{info['date']}, {info['cpu']} ({info['cpu_count']} CPUs), "
               f"commit {info.get('commit', '?')}{' (dirty)' if info.get('dirty') else ''}\n\n")
@@ -427,22 +497,37 @@ def cmd_bench(args) -> int:
               "time, mean and median over successes, median over all. PL: path length (rad, "
               "all arms) over successes. PL/SL: mean ratio of path length to the straight-line "
               "joint distance. iters: mean iterations.\n")
+    written = "table.md, results.csv, results.json, instances.jsonl"
+    if planners:
+        from planner.baselines import report
+
+        baseline = report.format_baseline_table(rows)
+        print(baseline, flush=True)
+        (out / "baselines.md").write_text(
+            header + baseline + "\nSR: success rate (judged by the shared validator). PT: mean "
+            "planning time over successes. PL: mean joint-space path length (rad, all arms) over "
+            f"successes. Time limit {settings['time_limit']:g} s for every planner; RRT* plans for "
+            f"{args.rrtstar_time:g} s.\n")
+        report.write_instances_csv(results, out / "instances.csv")
+        report.plot_sr_pt(rows, out / "baselines.png",
+                          title=f"{args.count} INSTANCES PER SCENARIO, SEED {args.seed}")
+        written += ", baselines.md, instances.csv, baselines.png"
     print(table, end="", flush=True)
     (out / "table.md").write_text(header + table + legend)
     bench.write_csv(rows, out / "results.csv")
     bench.write_json({"settings": settings, "machine": info, "rows": rows}, out / "results.json")
-    print(f"results in {out}/ (table.md, results.csv, results.json, instances.jsonl)",
-          file=sys.stderr, flush=True)
+    print(f"results in {out}/ ({written})", file=sys.stderr, flush=True)
     return EXIT_OK
 
 
 # ---------------------------------------------------------------------------------------------
 # dispatch
 
+from .cli_logs import add_logs, add_replay  # noqa: E402 - imports lazily
 from .cli_motion import add_bench_exec, add_execute, add_run, add_sim  # noqa: E402 - imports lazily
 
 SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run,
-                               add_bench_exec]
+                               add_bench_exec, add_logs, add_replay]
 
 
 def build_parser() -> argparse.ArgumentParser:

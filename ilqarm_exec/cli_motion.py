@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_UNSOLVED, EXIT_REJECTED, EXIT_ABORTED = 0, 1, 2, 3, 4, 5
 
@@ -49,16 +51,71 @@ def _executor_config(args):
     return ExecutorConfig(**kw)
 
 
-def _execute(plan, goal, limits, cell_name: str, args, port: int | None) -> int:
+def _add_recording_arguments(p: argparse.ArgumentParser, out: bool = True) -> None:
+    if out:
+        p.add_argument("--out", type=Path, default=None,
+                       help="the run folder (default <log dir>/<UTC time>-<name>/)")
+    p.add_argument("--log-dir", type=Path, default=None,
+                   help="where run folders go (default $ILQARM_LOG_DIR, else logs/ in the repository)")
+    p.add_argument("--no-record", action="store_true",
+                   help="do not record run.mcap / run.rrd / summary.json")
+
+
+@contextmanager
+def recording(run_dir: Path | None, name: str, kind: str, writer: str = "process") -> Iterator:
+    """A RunRecorder for ``run_dir`` (None: no recording, yields None). Closed on the way out
+    (also on Ctrl-C / SIGTERM: both files are finalized), printing where the run went."""
+    if run_dir is None:
+        yield None
+        return
+    from .recording import RunRecorder, sigterm_as_interrupt
+
+    recorder = RunRecorder(run_dir, name, kind, writer=writer)
+    failed = True
+    try:
+        with sigterm_as_interrupt():
+            yield recorder
+        failed = False
+    finally:
+        summary = recorder.close(outcome="interrupted" if failed else None)
+        rrd = summary.get("rrd") or {}
+        dropped = summary["recorder"]["dropped"]
+        note = f", {dropped} dropped" if dropped else ""
+        rrd_note = "run.rrd" if rrd.get("ok") else f"no .rrd ({rrd.get('error', 'skipped')})"
+        print(f"recorded {summary['message_total']} messages{note} -> {run_dir}/ "
+              f"(run.mcap, {rrd_note}, summary.json)", flush=True)
+
+
+def _run_dir(args, name: str) -> Path | None:
+    """Where to record (None with --no-record)."""
+    from .recording import new_run_dir
+
+    if getattr(args, "no_record", False):
+        return None
+    return new_run_dir(name, getattr(args, "log_dir", None), getattr(args, "out", None))
+
+
+def _execute(plan, goal, limits, cell_name: str, args, port: int | None, recorder=None) -> int:
+    from .check import check_plan
     from .executor import Executor
     from .motion import cancel_on_signals, executor_link
 
-    with executor_link(cell_name, plan.arm_names, port, args.zenoh_config) as link:
-        executor = Executor(link, limits, _executor_config(args))
+    with executor_link(cell_name, plan.arm_names, port, args.zenoh_config, observer=recorder) as link:
+        executor = Executor(link, limits, _executor_config(args), observer=recorder)
+        if recorder is not None:
+            recorder.begin_execution(plan.arm_names)
+            report = check_plan(plan, limits)
+            if report.ok:  # a failing plan check is reported by the executor itself
+                recorder.on_check(report)
         print(f"executing {plan.problem!r} on cell {cell_name!r} ({len(plan.arm_names)} arms, "
               f"{plan.duration:.1f} s) ...", flush=True)
-        with cancel_on_signals(executor):
-            result = executor.execute(plan, goal=goal)
+        result = None
+        try:
+            with cancel_on_signals(executor):
+                result = executor.execute(plan, goal=goal)
+        finally:
+            if recorder is not None and result is not None:
+                recorder.end_execution(result)
     print(result.summary(), flush=True)
     out = getattr(args, "result_out", None)
     if out is not None:
@@ -104,7 +161,9 @@ def add_execute(subparsers) -> None:
     p.add_argument("plan", type=Path, help="plan JSON (from ilqarm plan)")
     p.add_argument("--cell", type=Path, default=None,
                    help="cell file giving the key namespace (default configs/cells/dual_ur5e.toml)")
-    p.add_argument("--result-out", type=Path, default=None, help="write the execution result JSON here")
+    p.add_argument("--result-out", type=Path, default=None,
+                   help="write the execution result JSON here (default: execution.json in the run folder)")
+    _add_recording_arguments(p)
     _add_executor_arguments(p)
     p.set_defaults(func=cmd_execute)
 
@@ -125,7 +184,34 @@ def cmd_execute(args) -> int:
     except Exception as exc:  # noqa: BLE001 - a bad cell file is bad input
         _err(f"{args.cell}: bad cell file: {exc}")
         return EXIT_BAD_INPUT
-    return _execute(plan, plan.goal, load_arm_model().limits, cell.name, args, args.port)
+    limits = load_arm_model().limits
+    run_dir = _run_dir(args, plan.problem or Path(args.plan).stem)
+    if run_dir is not None and args.result_out is None:
+        args.result_out = run_dir / "execution.json"
+    with recording(run_dir, plan.problem, "execute") as recorder:
+        if recorder is not None:
+            plan.save(run_dir / "plan.json")
+            _record_cell(recorder, cell, plan)
+            recorder.record_plan(plan)
+        return _execute(plan, plan.goal, limits, cell.name, args, args.port, recorder)
+
+
+def _record_cell(recorder, cell, plan) -> None:
+    """The scene of a plan executed in a cell: the cell's bases and obstacles as a Problem
+    message (source "cell"), start = the plan's first knot, goal = its goal."""
+    from planner.problem import ProblemError
+
+    bases = {a.name: a for a in cell.arms}
+    try:
+        arms = [bases[n] for n in plan.arm_names]
+        goal = plan.goal if plan.goal is not None else plan.q[-1]
+        problem = type(cell)(cell.name, tuple(arms), cell.obstacles).problem(
+            plan.q[0], goal, name=plan.problem or cell.name, dt=plan.dt,
+            horizon=plan.duration)
+    except (KeyError, ProblemError, ValueError) as exc:
+        _err(f"recording without the scene: {exc}")
+        return
+    recorder.record_problem(problem, None, source="cell")
 
 
 def add_run(subparsers) -> None:
@@ -141,19 +227,20 @@ def add_run(subparsers) -> None:
                         "configs/cells/dual_ur5e.toml)")
     p.add_argument("--no-sim", action="store_true", help="use adapters that are already running")
     p.add_argument("--out", type=Path, default=None,
-                   help="where to write plan.json and execution.json (default logs/<UTC time>-<name>/)")
+                   help="the run folder: plan.json, execution.json, run.mcap, run.rrd, summary.json "
+                        "(default <log dir>/<UTC time>-<name>/)")
+    _add_recording_arguments(p, out=False)
     _add_executor_arguments(p)
     p.set_defaults(func=cmd_run)
 
 
 def cmd_run(args) -> int:
-    import datetime as dt
-
     from hw_adapters import zenoh_session
     from planner.problem import ProblemError, load_problem
     from planner.scenarios import load_cell
-    from planner.solver import plan as run_planner
-    from .motion import DEFAULT_CELL, DEFAULT_PROBLEM, ROOT, SIM_CELL_NAME, embedded_cell
+    from planner.solver import PlannerOptions, plan as run_planner
+    from .motion import DEFAULT_CELL, DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell
+    from .recording import new_run_dir
 
     problem_path = args.problem or DEFAULT_PROBLEM
     try:
@@ -167,36 +254,89 @@ def cmd_run(args) -> int:
     except Exception as exc:  # noqa: BLE001
         _err(f"{cell_path}: bad cell file: {exc}")
         return EXIT_BAD_INPUT
-    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    out_dir = args.out or ROOT / "logs" / f"{stamp}-{problem.name}"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = new_run_dir(problem.name, args.log_dir, args.out)
     args.result_out = out_dir / "execution.json"
+    options = PlannerOptions()
+    with recording(None if args.no_record else out_dir, problem.name, "run") as recorder:
+        print(f"planning {problem.name!r}: {problem.n_arms} arms, {problem.horizon:g} s ...", flush=True)
+        if recorder is not None:
+            recorder.record_problem(problem, options)
+        result = run_planner(problem, options,
+                             on_iteration=recorder.on_iteration if recorder is not None else None)
+        result.save(out_dir / "plan.json")
+        if recorder is not None:
+            recorder.record_plan(result)
+        print(f"  {'solved' if result.success else 'NOT SOLVED'} in {result.planning_time_s:.3f} s, "
+              f"{result.iterations} iterations, path {result.path_length():.2f} rad "
+              f"-> {out_dir / 'plan.json'}", flush=True)
+        if not result.success:
+            _err(f"not executing an unsolved plan: {result.message}")
+            return EXIT_UNSOLVED
+        limits = problem.robot.limits
+        if args.no_sim:
+            return _execute(result, result.goal, limits, cell_name, args, args.port, recorder)
+        port = args.port or zenoh_session.free_port()
+        with embedded_cell(problem=problem_path, cell=cell_path, cell_name=cell_name, port=port):
+            print(f"started the PyBullet cell {cell_name!r} (tcp/127.0.0.1:{port})", flush=True)
+            return _execute(result, result.goal, limits, cell_name, args, port, recorder)
 
-    print(f"planning {problem.name!r}: {problem.n_arms} arms, {problem.horizon:g} s ...", flush=True)
-    result = run_planner(problem, on_iteration=None)
-    result.save(out_dir / "plan.json")
-    print(f"  {'solved' if result.success else 'NOT SOLVED'} in {result.planning_time_s:.3f} s, "
-          f"{result.iterations} iterations, path {result.path_length():.2f} rad "
-          f"-> {out_dir / 'plan.json'}", flush=True)
-    if not result.success:
-        _err(f"not executing an unsolved plan: {result.message}")
-        return EXIT_UNSOLVED
-    limits = problem.robot.limits
-    if args.no_sim:
-        return _execute(result, result.goal, limits, cell_name, args, args.port)
-    port = args.port or zenoh_session.free_port()
-    with embedded_cell(problem=problem_path, cell=cell_path, cell_name=cell_name, port=port):
-        print(f"started the PyBullet cell {cell_name!r} (tcp/127.0.0.1:{port})", flush=True)
-        return _execute(result, result.goal, limits, cell_name, args, port)
+
+class _GapTap:
+    """ExecutionObserver measuring the longest pause between two commands (bench-exec)."""
+
+    def __init__(self):
+        self.last_ns = 0
+        self.max_gap_ns = 0
+
+    def on_event(self, event) -> None:
+        pass
+
+    def on_command(self, t_ns, phase, q, qd, qdd) -> None:
+        if self.last_ns and t_ns - self.last_ns > self.max_gap_ns:
+            self.max_gap_ns = t_ns - self.last_ns
+        self.last_ns = t_ns
+
+    def on_state(self, report, recv_ns) -> None:
+        pass
+
+
+class _Tee:
+    """Two observers in one (the first: the gap tap, the second: the recorder)."""
+
+    def __init__(self, first, second):
+        self.first, self.second = first, second
+
+    def on_event(self, event) -> None:
+        self.second.on_event(event)
+
+    def on_command(self, t_ns, phase, q, qd, qdd) -> None:
+        self.first.on_command(t_ns, phase, q, qd, qdd)
+        self.second.on_command(t_ns, phase, q, qd, qdd)
+
+    def on_state(self, report, recv_ns) -> None:
+        self.second.on_state(report, recv_ns)
+
+    def on_check(self, report) -> None:
+        self.second.on_check(report)
 
 
 def add_bench_exec(subparsers) -> None:
     p = subparsers.add_parser(
         "bench-exec", help="benchmark execution: deadline misses, command latency, tracking error",
         description="Plan the default problem and its reverse, then execute them back and forth "
-                    "on an embedded PyBullet cell and print the control-loop figures.")
-    p.add_argument("--runs", type=int, default=4, help="executions (alternating directions, default 4)")
+                    "on an embedded PyBullet cell and print the control-loop figures, with "
+                    "recording off and on (interleaved), and the MCAP bytes per second.")
+    p.add_argument("--runs", type=int, default=4,
+                   help="executions per recording mode (alternating directions, default 4)")
     p.add_argument("--problem", type=Path, default=None, help="problem (default: the dual-UR5e cross)")
+    p.add_argument("--record", choices=("both", "on", "off"), default="both",
+                   help="execute with recording off and on, interleaved (both, default), or only "
+                        "one of them")
+    p.add_argument("--no-record", dest="record", action="store_const", const="off",
+                   help="same as --record off")
+    p.add_argument("--rrd", action="store_true", help="also write run.rrd for the recorded runs")
+    p.add_argument("--log-dir", type=Path, default=None,
+                   help="where the recorded runs go (default $ILQARM_LOG_DIR, else logs/)")
     _add_executor_arguments(p)
     p.set_defaults(func=cmd_bench_exec)
 
@@ -209,6 +349,7 @@ def cmd_bench_exec(args) -> int:
     from planner.solver import plan as run_planner
     from .executor import Executor
     from .motion import DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell, executor_link
+    from .recording import RunRecorder, new_run_dir
 
     path = args.problem or DEFAULT_PROBLEM
     forward = load_problem(path)
@@ -216,37 +357,95 @@ def cmd_bench_exec(args) -> int:
     for arm in raw["arms"]:
         arm["start"], arm["goal"] = arm["goal"], arm["start"]
     backward = parse_problem(raw)
+    problems = [forward, backward]
     plans = [run_planner(forward), run_planner(backward)]
     if not all(p.success for p in plans):
         _err("the benchmark problem (or its reverse) is not solved")
         return EXIT_UNSOLVED
+    modes = {"both": ("off", "on"), "on": ("on",), "off": ("off",)}[args.record]
+    bench_dir = new_run_dir("bench-exec", args.log_dir) if "on" in modes else None
     port = args.port or zenoh_session.free_port()
-    results = []
+    results: dict[str, list] = {m: [] for m in modes}
+    gaps_ms: dict[str, list] = {m: [] for m in modes}
+    failed = EXIT_OK
+    recorded: list[dict] = []
+    total = args.runs * len(modes)
     with embedded_cell(problem=path, cell=None, cell_name=SIM_CELL_NAME, port=port), \
             executor_link(SIM_CELL_NAME, plans[0].arm_names, port, args.zenoh_config) as link:
         executor = Executor(link, forward.robot.limits, _executor_config(args))
-        for run in range(args.runs):
-            plan = plans[run % 2]
-            res = executor.execute(plan, goal=plan.goal)
-            results.append(res)
+        for k in range(1, total + 1):
+            # the arms end where the last execution went: alternate directions, and give each
+            # mode both directions equally often (off fwd, on back, on fwd, off back, ...)
+            plan, problem = plans[(k - 1) % 2], problems[(k - 1) % 2]
+            mode = modes[(k // 2) % len(modes)]
+            recorder = None
+            if mode == "on":
+                recorder = RunRecorder(bench_dir / f"{k:02d}-{'fwd' if k % 2 else 'back'}",
+                                       problem.name, "bench-exec", rrd=args.rrd, writer="process")
+                recorder.record_problem(problem)
+                recorder.record_plan(plan)
+                recorder.begin_execution(plan.arm_names)
+            gap = _GapTap()  # the longest pause between commands, with and without recording
+            link.observer = executor.observer = gap if recorder is None else _Tee(gap, recorder)
+            res = None
+            try:
+                res = executor.execute(plan, goal=plan.goal)
+            finally:
+                link.observer = executor.observer = None
+                if recorder is not None:
+                    if res is not None:
+                        recorder.end_execution(res)
+                    summary = recorder.close()
+                    recorded.append(summary)
+            results[mode].append(res)
+            gaps_ms[mode].append(gap.max_gap_ns / 1e6)
+            extra = f", longest pause between commands {gap.max_gap_ns / 1e6:.1f} ms"
+            if recorder is not None:
+                extra += (f", recorded {summary['message_total']} messages "
+                          f"({summary['recorder']['dropped']} dropped), "
+                          f"{(summary['mcap_bytes_per_s_execution'] or 0) / 1e3:.1f} kB/s, writer CPU "
+                          f"{summary['recorder'].get('writer_cpu_s') or 0:.2f} s")
             if res.outcome != "succeeded":
-                print(f"run {run + 1}/{args.runs}: {res.summary()}", flush=True)
-                return EXIT_ABORTED if res.outcome == "aborted" else EXIT_REJECTED
-            print(f"run {run + 1}/{args.runs}: {res.outcome}, {res.deadline_misses}/{res.ticks} "
-                  f"misses, latency p50 {res.latency_p50_ms:.3f} p99 {res.latency_p99_ms:.3f} ms, "
-                  f"max tracking {max(res.max_tracking_error):.4f} rad", flush=True)
-    ticks = sum(r.ticks for r in results)
-    misses = sum(r.deadline_misses for r in results)
-    lat50 = np.median([r.latency_p50_ms for r in results])
-    lat99 = max(r.latency_p99_ms for r in results)
-    late99 = max(r.lateness_p99_ms for r in results)
-    track = max(max(r.max_tracking_error) for r in results)
-    final = max(max(r.final_error) for r in results)
-    print(f"\n{len(results)} executions at {args.rate:g} Hz, {len(plans[0].arm_names)} arms:")
-    print(f"| deadline misses | {misses}/{ticks} ({100.0 * misses / max(ticks, 1):.3f} %) |")
-    print(f"| tick lateness p99 (worst run) | {late99:.3f} ms |")
-    print(f"| command latency executor -> adapter p50 (median run) / p99 (worst run) | "
-          f"{lat50:.3f} / {lat99:.3f} ms |")
-    print(f"| max tracking error (commanded vs measured) | {track:.4f} rad |")
-    print(f"| max final error | {final:.5f} rad |")
-    return EXIT_OK
+                print(f"run {k}/{total} (recording {mode}): {res.summary()}{extra}", flush=True)
+                failed = EXIT_ABORTED if res.outcome == "aborted" else EXIT_REJECTED
+                results[mode].pop()
+                break
+            print(f"run {k}/{total} (recording {mode}): {res.outcome}, {res.deadline_misses}/"
+                  f"{res.ticks} misses, lateness p99 {res.lateness_p99_ms:.3f} ms, latency p50 "
+                  f"{res.latency_p50_ms:.3f} p99 {res.latency_p99_ms:.3f} ms, max tracking "
+                  f"{max(res.max_tracking_error):.4f} rad{extra}", flush=True)
+    if any(not rs for rs in results.values()):
+        return failed or EXIT_ABORTED
+    print(f"\n{', '.join(f'{len(results[m])} executions recording {m}' for m in modes)} at "
+          f"{args.rate:g} Hz, {len(plans[0].arm_names)} arms"
+          + (" (stopped at the first failed execution)" if failed else "") + ":")
+    print("| | " + " | ".join(f"recording {m}" for m in modes) + " |")
+    print("|---|" + "---|" * len(modes))
+
+    def row(label, fn):
+        print(f"| {label} | " + " | ".join(fn(results[m]) for m in modes) + " |")
+
+    def misses(rs):
+        ticks, miss = sum(r.ticks for r in rs), sum(r.deadline_misses for r in rs)
+        return f"{miss}/{ticks} ({100.0 * miss / max(ticks, 1):.3f} %)"
+
+    row("deadline misses", misses)
+    row("tick lateness p50 (median run) / p99 (worst run)", lambda rs: (
+        f"{np.median([r.lateness_p50_ms for r in rs]):.3f} / {max(r.lateness_p99_ms for r in rs):.3f} ms"))
+    row("command latency executor -> adapter p50 (median run) / p99 (worst run)", lambda rs: (
+        f"{np.median([r.latency_p50_ms for r in rs]):.3f} / {max(r.latency_p99_ms for r in rs):.3f} ms"))
+    print(f"| longest pause between commands (median run / worst run) | " + " | ".join(
+        f"{np.median(gaps_ms[m]):.1f} / {max(gaps_ms[m]):.1f} ms" for m in modes) + " |")
+    row("max tracking error (commanded vs measured)",
+        lambda rs: f"{max(max(r.max_tracking_error) for r in rs):.4f} rad")
+    row("max final error", lambda rs: f"{max(max(r.final_error) for r in rs):.5f} rad")
+    if recorded:
+        rates = [s["mcap_bytes_per_s_execution"] or 0.0 for s in recorded]
+        msgs = [s["message_total"] / s["durations_s"]["execution"] for s in recorded
+                if s["durations_s"]["execution"]]
+        drops = sum(s["recorder"]["dropped"] for s in recorded)
+        depth = max(s["recorder"]["max_queue_depth"] for s in recorded)
+        print(f"\nrecording: MCAP {np.mean(rates) / 1e3:.1f} kB/s of execution (mean; "
+              f"{min(rates) / 1e3:.1f}-{max(rates) / 1e3:.1f}), {np.mean(msgs):.0f} messages/s, "
+              f"{drops} dropped, max queue depth {depth}; runs in {bench_dir}/")
+    return failed

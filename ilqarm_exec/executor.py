@@ -116,6 +116,9 @@ class ExecutionObserver(Protocol):
 
     def on_state(self, report: JointStateReport, recv_ns: int) -> None: ...
 
+    # optional: ``on_check(report: CheckReport)`` is called, when present, with every check
+    # report the executor acts on (the start check, and the report of a rejected plan)
+
 
 class CellLink:
     """The executor's end of the wire: command publishers, state and liveliness subscribers."""
@@ -290,10 +293,17 @@ class Executor:
             self.observer.on_event(event)
         return event
 
+    def _report_check(self, report: CheckReport) -> None:
+        # optional observer hook (a recorder): every check report this executor acts on
+        on_check = getattr(self.observer, "on_check", None)
+        if on_check is not None:
+            on_check(report)
+
     def _reject(self, result: ExecutionResult, reason: str, report: CheckReport | None = None):
         result.outcome, result.reason = "rejected", reason
         if report is not None:
             result.check = report.to_dict()
+            self._report_check(report)
         self._event(result, "reject", reason)
         return result
 
@@ -337,13 +347,35 @@ class Executor:
             interp = PlanInterpolator(plan, self.limits, cfg.rate_hz)
         q_meas, _ = link.measured()
         start = check_start(plan, q_meas, cfg.start_tolerance)
-        if not start.ok:
+        if start.ok:
+            self._report_check(start)
+        else:
             return self._reject(result, f"plan does not start at the measured state: {start.summary()}", start)
         goal_q = np.asarray(goal if goal is not None else plan.q[-1], dtype=float)
         return self._stream(plan, interp, goal_q, result)
 
     def _stream(self, plan: Plan, interp: PlanInterpolator, goal_q: np.ndarray,
                 result: ExecutionResult) -> ExecutionResult:
+        # Real-time hygiene for the control loop: SCHED_FIFO where permitted, Zenoh's callback
+        # threads handing the GIL back within 0.5 ms (CPython's default switch interval is
+        # 5 ms), and no garbage-collection pause inside a period.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(5e-4)
+        policy = _realtime_priority(self.config.realtime_priority)
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.disable()
+        try:
+            return self._loop(plan, interp, goal_q, result)
+        finally:
+            sys.setswitchinterval(switch)
+            if gc_was_enabled:
+                gc.enable()
+            if policy is not None:
+                _restore_priority(policy)
+
+    def _loop(self, plan: Plan, interp: PlanInterpolator, goal_q: np.ndarray,
+              result: ExecutionResult) -> ExecutionResult:
         cfg, link = self.config, self.link
         names = link.arm_names
         n = len(names)
