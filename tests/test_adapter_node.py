@@ -182,7 +182,8 @@ def test_node_end_to_end(executor):
         print(f"\nnode: state reports {rate:.0f} Hz; command transport p50 {np.percentile(transport, 50):.0f} us "
               f"p99 {np.percentile(transport, 99):.0f} us; command -> state echo p50 "
               f"{np.percentile(state_back, 50):.0f} us p99 {np.percentile(state_back, 99):.0f} us")
-        assert np.percentile(state_back, 50) < 5000  # generous: shared 2-CPU CI machine
+        # every command came back in a state report (timing figures belong to bench-exec)
+        assert np.all(state_back > 0) and np.all(transport > 0)
 
         # -- malformed / unwanted messages on the command key: counted and ignored
         q_before = np.array(ex.states["a0"].q)
