@@ -257,7 +257,7 @@ def _replay_execute(run: Path, args) -> int:
     from planner.robot import load_arm_model
     from planner.scenarios import load_cell
     from . import ros2_msgs as M
-    from .cli_motion import _execute, _record_cell, _run_dir, recording
+    from .cli_motion import _execute, _forwarder_priority, _record_cell, _run_dir, recording
     from .motion import DEFAULT_CELL
     from .recording import plan_from_message, read_run
 
@@ -277,7 +277,8 @@ def _replay_execute(run: Path, args) -> int:
     run_dir = _run_dir(args, f"replay-{plan.problem}")
     if run_dir is not None and args.result_out is None:
         args.result_out = run_dir / "execution.json"
-    with recording(run_dir, plan.problem, "replay-execute") as recorder:
+    with recording(run_dir, plan.problem, "replay-execute",
+                   rt_priority=_forwarder_priority(args)) as recorder:
         if recorder is not None:
             plan.save(run_dir / "plan.json")
             _record_cell(recorder, cell, plan)

@@ -61,8 +61,15 @@ def _add_recording_arguments(p: argparse.ArgumentParser, out: bool = True) -> No
                    help="do not record run.mcap / run.rrd / summary.json")
 
 
+def _forwarder_priority(args) -> int:
+    """SCHED_FIFO priority of the recorder's forwarder thread: 1 (the lowest, below the loop's)
+    when the control loop runs SCHED_FIFO, else 0 (SCHED_OTHER, like the loop)."""
+    return 1 if _executor_config(args).realtime_priority > 1 else 0
+
+
 @contextmanager
-def recording(run_dir: Path | None, name: str, kind: str, writer: str = "process") -> Iterator:
+def recording(run_dir: Path | None, name: str, kind: str, writer: str = "process",
+              rt_priority: int = 0) -> Iterator:
     """A RunRecorder for ``run_dir`` (None: no recording, yields None). Closed on the way out
     (also on Ctrl-C / SIGTERM: both files are finalized), printing where the run went."""
     if run_dir is None:
@@ -70,7 +77,7 @@ def recording(run_dir: Path | None, name: str, kind: str, writer: str = "process
         return
     from .recording import RunRecorder, sigterm_as_interrupt
 
-    recorder = RunRecorder(run_dir, name, kind, writer=writer)
+    recorder = RunRecorder(run_dir, name, kind, writer=writer, rt_priority=rt_priority)
     failed = True
     try:
         with sigterm_as_interrupt():
@@ -188,7 +195,7 @@ def cmd_execute(args) -> int:
     run_dir = _run_dir(args, plan.problem or Path(args.plan).stem)
     if run_dir is not None and args.result_out is None:
         args.result_out = run_dir / "execution.json"
-    with recording(run_dir, plan.problem, "execute") as recorder:
+    with recording(run_dir, plan.problem, "execute", rt_priority=_forwarder_priority(args)) as recorder:
         if recorder is not None:
             plan.save(run_dir / "plan.json")
             _record_cell(recorder, cell, plan)
@@ -257,7 +264,8 @@ def cmd_run(args) -> int:
     out_dir = new_run_dir(problem.name, args.log_dir, args.out)
     args.result_out = out_dir / "execution.json"
     options = PlannerOptions()
-    with recording(None if args.no_record else out_dir, problem.name, "run") as recorder:
+    with recording(None if args.no_record else out_dir, problem.name, "run",
+                   rt_priority=_forwarder_priority(args)) as recorder:
         print(f"planning {problem.name!r}: {problem.n_arms} arms, {problem.horizon:g} s ...", flush=True)
         if recorder is not None:
             recorder.record_problem(problem, options)
@@ -381,7 +389,8 @@ def cmd_bench_exec(args) -> int:
             recorder = None
             if mode == "on":
                 recorder = RunRecorder(bench_dir / f"{k:02d}-{'fwd' if k % 2 else 'back'}",
-                                       problem.name, "bench-exec", rrd=args.rrd, writer="process")
+                                       problem.name, "bench-exec", rrd=args.rrd, writer="process",
+                                       rt_priority=_forwarder_priority(args))
                 recorder.record_problem(problem)
                 recorder.record_plan(plan)
                 recorder.begin_execution(plan.arm_names)

@@ -59,6 +59,7 @@ MCAP_NAME, RRD_NAME, SUMMARY_NAME = "run.mcap", "run.rrd", "summary.json"
 UR_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
              "wrist_2_joint", "wrist_3_joint")
 WRITER_NICE = 5  # the writer process yields the CPU to the control loop and the adapters
+WRITER_START_TIMEOUT = 30.0  # s for the writer process to start
 FORWARD_PERIOD = 0.01  # s between the forwarder's batches
 FORWARD_BATCH = 64  # items pickled per GIL hold (~0.1 ms); a backlog goes out in several writes
 MOVING_PHASES = ("plan", "approach")  # where the executor judges tracking (not settle/stopping)
@@ -688,7 +689,7 @@ class RunRecorder:
     def __init__(self, run_dir: Path, name: str, kind: str, *, command: Sequence[str] | None = None,
                  queue_size: int = 200_000, flush_interval: float = 0.2,
                  chunk_size: int = 256 * 1024, tf_rate_hz: float = 50.0, rrd: bool = True,
-                 fast_cdr: bool = True, writer: str = "thread"):
+                 fast_cdr: bool = True, writer: str = "thread", rt_priority: int = 0):
         if writer not in ("thread", "process"):
             raise ValueError(f"writer must be 'thread' or 'process', not {writer!r}")
         self.run_dir = Path(run_dir)
@@ -713,6 +714,7 @@ class RunRecorder:
         self._stop = threading.Event()
         self._stats: dict[str, Any] | None = None
         self._writer_error = ""
+        self._rt_priority = int(rt_priority)
         # a summary from the start, so that a killed run is still listed (outcome "running")
         write_summary(self.summary_path, {
             "name": name, "kind": kind, "outcome": "running",
@@ -734,9 +736,30 @@ class RunRecorder:
                 [sys.executable, "-m", "ilqarm_exec.recording", json.dumps(config),
                  str(self.summary_path)],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, bufsize=0)
+            self._await_writer(WRITER_START_TIMEOUT)
             target = self._run_forwarder
         self._thread = threading.Thread(target=target, name=f"ilqarm-recorder-{writer}", daemon=True)
         self._thread.start()
+
+    def _await_writer(self, timeout: float) -> None:
+        """Wait for the writer process's ``ready`` line (its MCAP is open, header on disk), so
+        that its start-up (~0.3 s of imports) never overlaps what is being recorded."""
+        import select
+
+        fd = self._proc.stdout.fileno()
+        deadline = time.monotonic() + timeout
+        line = b""
+        while not line.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            ready, _, _ = select.select([fd], [], [], max(0.0, left))
+            if not ready:
+                self._writer_error = f"writer process not ready within {timeout:g} s"
+                return
+            chunk = os.read(fd, 1)
+            if not chunk:
+                self._writer_error = f"writer process exited ({self._proc.poll()}) at start-up"
+                return
+            line += chunk
 
     # ---- producers (never block) --------------------------------------------------------------
 
@@ -805,6 +828,14 @@ class RunRecorder:
 
     def _run_forwarder(self) -> None:
         q, fd = self._queue, self._proc.stdin.fileno()
+        if self._rt_priority > 0:
+            # Next to a SCHED_FIFO control loop (priority above this one), this thread runs
+            # SCHED_FIFO too, so that no other process preempts it while it holds the GIL the
+            # loop may be waiting for (~50 us every 10 ms).
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+            except (OSError, AttributeError):
+                pass
         while True:
             stopping = self._stop.is_set()
             batch = []
@@ -956,6 +987,8 @@ def _writer_process_main(argv: Sequence[str]) -> int:
     summary_path = Path(argv[1])
     core = WriterCore(**config)
     core.flush()  # the header and schemas are on disk
+    sys.stdout.write("ready\n")
+    sys.stdout.flush()
     try:  # started at full priority (quickly); from now on it yields to the control loop
         os.nice(WRITER_NICE)  # it needs ~5-10 % of a core
     except OSError:
