@@ -24,7 +24,7 @@ import coal
 import numpy as np
 
 from .geometry import capsule_capsule
-from .kinematics import Frames, forward_kinematics, transform_points
+from .kinematics import Frames, cross, forward_kinematics, point_rates, transform_points
 from .problem import Obstacle, Problem, ProblemError
 from .robot import DOF, ArmModel, base_transform
 
@@ -72,27 +72,6 @@ class CellDistances:
     def minimum(self) -> float:
         values = [g.d.min() for g in (self.self_, self.inter, self.env) if g.d.size]
         return float(min(values)) if values else float("inf")
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross spends most of its time on axis bookkeeping for arrays this small
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def _rates(axes: np.ndarray, moments: np.ndarray, joint: np.ndarray, point: np.ndarray,
-           direction: np.ndarray) -> np.ndarray:
-    """direction' J(point) for E entries: axes/moments (E, 6, 3), joint (E,), point/direction (E, 3).
-
-    With joint axis z_j through o_j and moment w_j = z_j x o_j (Plucker coordinates), the
-    velocity of p is z_j x p - w_j, so direction . v = z_j . (p x direction) - w_j . direction.
-    """
-    m = _cross(point, direction)
-    rate = (axes @ m[..., None])[..., 0] - (moments @ direction[..., None])[..., 0]
-    return rate * (np.arange(1, DOF + 1) <= joint[..., None])
 
 
 @dataclass
@@ -210,7 +189,7 @@ class CellCollision:
         link_pose = frames.poses[:, :, self.joint]  # (M, N, C, 4, 4)
         w0 = transform_points(link_pose, self.p0)  # (M, N, C, 3)
         w1 = transform_points(link_pose, self.p1)
-        geo = _Geometry(w0, w1, (w0 + w1) / 2, frames.axes, _cross(frames.axes, frames.origins),
+        geo = _Geometry(w0, w1, (w0 + w1) / 2, frames.axes, cross(frames.axes, frames.origins),
                         link_pose, gradients, threshold, exact_below)
         groups = (self._self(geo), self._inter(geo), self._env(geo))
         if gradients and active_below is None:
@@ -254,7 +233,7 @@ class CellCollision:
             return PairDistances(d)
         t, arm, k = act
         z, mo = geo.axes[t, arm], geo.moments[t, arm]
-        grad = (_rates(z, mo, self.joint[b][k], pb, nrm) - _rates(z, mo, self.joint[a][k], pa, nrm))
+        grad = (point_rates(z, mo, self.joint[b][k], pb, nrm) - point_rates(z, mo, self.joint[a][k], pa, nrm))
         return PairDistances(d, act, grad)
 
     def _inter(self, geo: "_Geometry") -> PairDistances:
@@ -272,8 +251,8 @@ class CellCollision:
         if not geo.gradients:
             return PairDistances(d)
         t, p, k = act
-        grad_a = -_rates(geo.axes[t, ia[p]], geo.moments[t, ia[p]], self.joint[ca][k], pa, nrm)
-        grad_b = _rates(geo.axes[t, ib[p]], geo.moments[t, ib[p]], self.joint[cb][k], pb, nrm)
+        grad_a = -point_rates(geo.axes[t, ia[p]], geo.moments[t, ia[p]], self.joint[ca][k], pa, nrm)
+        grad_b = point_rates(geo.axes[t, ib[p]], geo.moments[t, ib[p]], self.joint[cb][k], pb, nrm)
         return PairDistances(d, act, grad_a, grad_b)
 
     def _env(self, geo: "_Geometry") -> PairDistances:
@@ -348,7 +327,7 @@ class CellCollision:
             offset += d.shape[-1]
         t, a, kk = np.concatenate(ts), np.concatenate(arms), np.concatenate(ks)
         cap = kk // n_other
-        grad = -_rates(geo.axes[t, a], geo.moments[t, a], self.joint[mv][cap],
+        grad = -point_rates(geo.axes[t, a], geo.moments[t, a], self.joint[mv][cap],
                        np.concatenate(pts), np.concatenate(nrms))
         return PairDistances(d_all, (t, a, kk), grad)
 

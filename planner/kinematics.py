@@ -64,16 +64,30 @@ def transform_points(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     return (poses[..., :3, :3] @ points[..., None])[..., 0] + poses[..., :3, 3]
 
 
-def point_jacobian_dot(axes: np.ndarray, origins: np.ndarray, joint: np.ndarray,
-                       point: np.ndarray, direction: np.ndarray) -> np.ndarray:
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross spends most of its time on axis bookkeeping here)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def point_rates(axes: np.ndarray, moments: np.ndarray, joint: np.ndarray, point: np.ndarray,
+                direction: np.ndarray) -> np.ndarray:
     """``direction' J(point)``: how fast ``point`` moves along ``direction`` per unit joint rate.
 
-    axes, origins: (..., 6, 3) for the arm that carries the point; joint: (...) index 0..6 of the
-    joint that moves the point's link (0: fixed); point, direction: (..., 3). Returns (..., 6).
-    For revolute joint j the point velocity is z_j x (p - o_j), so
-    direction . (z_j x (p - o_j)) = z_j . ((p - o_j) x direction).
+    axes, moments: (..., 6, 3) joint axes z_j and Plucker moments w_j = z_j x o_j of the arm
+    that carries the point; joint: (...) index 0..6 of the joint that moves the point's link
+    (0: fixed); point, direction: (..., 3). Returns (..., 6). The velocity of p under joint j is
+    z_j x p - w_j, so direction . v = z_j . (p x direction) - w_j . direction.
     """
-    lever = point[..., None, :] - origins
-    rate = np.einsum("...jk,...jk->...j", axes, np.cross(lever, direction[..., None, :]))
-    moving = np.arange(1, DOF + 1) <= np.asarray(joint)[..., None]
-    return np.where(moving, rate, 0.0)
+    m = cross(point, direction)
+    rate = (axes @ m[..., None])[..., 0] - (moments @ direction[..., None])[..., 0]
+    return rate * (np.arange(1, DOF + 1) <= np.asarray(joint)[..., None])
+
+
+def point_jacobian_dot(axes: np.ndarray, origins: np.ndarray, joint: np.ndarray,
+                       point: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """``point_rates`` from joint axes and origins (..., 6, 3) instead of Plucker moments."""
+    return point_rates(axes, cross(axes, origins), joint, point, direction)

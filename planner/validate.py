@@ -1,10 +1,11 @@
-"""Validation of a finished trajectory over its continuous motion, with coal as the referee.
+"""Validation of a finished trajectory over its continuous motion.
 
 The motion between knots is the plan's own: constant acceleration per step. The validator
 checks
 
 * collisions: for every capsule pair and every step, either the step is *proven* clear, or
-  coal (through a pinocchio GeometryModel of the whole cell) measures the pair at
+  the pair is measured (closed form for capsules, spheres and the floor, coal for boxes and
+  cylinders; tests/test_solver.py cross-checks verdicts with pinocchio + coal) at
   ``max(min_substeps, delta / resolution)`` sub-steps. A step is proven clear for a pair when
   ``(d(t) + d(t+1) - delta) / 2 >= clearance``, where d are the closed-form capsule distances
   at the two knots (tests/test_geometry.py checks them against coal) and delta bounds how far
