@@ -261,6 +261,33 @@ def check_message(report, t_s: float) -> dict[str, Any]:
             "summary": report.summary()}
 
 
+SERVICE_TEXT_LIMIT = 64 * 1024  # bytes of a request body / reply kept in the MCAP
+
+
+def _cut_text(data: bytes) -> tuple[str, bool]:
+    """UTF-8 text of ``data`` (invalid bytes escaped), cut at SERVICE_TEXT_LIMIT bytes."""
+    cut = len(data) > SERVICE_TEXT_LIMIT
+    return bytes(data[:SERVICE_TEXT_LIMIT]).decode("utf-8", "backslashreplace"), cut
+
+
+def service_request_message(request_id: str, service: str, key_expr: str, body: bytes) -> dict[str, Any]:
+    """``ilqarm_msgs/msg/ServiceRequest`` fields (without the header) of a received request."""
+    text, cut = _cut_text(body)
+    return {"request_id": request_id, "service": service, "key_expr": key_expr,
+            "size": min(len(body), 0xFFFFFFFF), "body": text, "truncated": cut}
+
+
+def service_reply_message(request_id: str, service: str, reply: dict[str, Any],
+                          latency_s: float) -> dict[str, Any]:
+    """``ilqarm_msgs/msg/ServiceReply`` fields (without the header) of a reply dict
+    (``{"ok": ..., "error": {"code", "message"}, ...}``)."""
+    error = reply.get("error") or {}
+    text, cut = _cut_text(json.dumps(reply, default=_json_default).encode())
+    return {"request_id": request_id, "service": service, "ok": bool(reply.get("ok")),
+            "error_code": str(error.get("code", "")), "error_message": str(error.get("message", "")),
+            "latency_s": float(latency_s), "reply_json": text, "truncated": cut}
+
+
 def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -391,6 +418,7 @@ class WriterCore:
         self.plan_info: dict[str, Any] = {}
         self.result_info: dict[str, Any] = {}
         self.checks: list[dict[str, Any]] = []
+        self.service: dict[str, dict[str, int]] = {"requests": {}, "errors": {}}
         self.iterations = self.commands = self.states = 0
         # the longest pauses between consecutive commands and between one arm's state reports:
         # which side stalled when an adapter's watchdog fires
@@ -439,7 +467,7 @@ class WriterCore:
         exec_bytes = max(0, self._exec_bytes1 - self._exec_bytes0)
         return {"counts": dict(sorted(self.counts.items())), "flushes": self.flushes,
                 "errors": self.errors, "events": self.events, "plan_info": self.plan_info,
-                "result_info": self.result_info, "checks": self.checks,
+                "result_info": self.result_info, "checks": self.checks, "service": self.service,
                 "tracking": self.tracking.to_dict() if self.tracking is not None else None,
                 "iterations": self.iterations, "commands": self.commands, "states": self.states,
                 "execution_s": exec_s, "execution_bytes": exec_bytes,
@@ -527,6 +555,18 @@ class WriterCore:
             self._write(M.TOPIC_CHECK, "ilqarm_msgs/msg/CheckReport", msg, t)
             self.checks.append({"kind": msg["kind"], "ok": bool(msg["ok"]),
                                 "violations": len(msg["violations"]), "summary": msg["summary"]})
+        elif kind in ("srv_request", "srv_reply"):
+            _, t, msg = item
+            msg = dict(msg, header=M.header(self._exec_t(t) if self._exec_origin_ns is not None else 0.0))
+            if kind == "srv_request":
+                self._write(M.TOPIC_SERVICE_REQUEST, "ilqarm_msgs/msg/ServiceRequest", msg, t)
+                counts = self.service["requests"]
+                counts[msg["service"]] = counts.get(msg["service"], 0) + 1
+            else:
+                self._write(M.TOPIC_SERVICE_REPLY, "ilqarm_msgs/msg/ServiceReply", msg, t)
+                if msg["error_code"]:
+                    errors = self.service["errors"]
+                    errors[msg["error_code"]] = errors.get(msg["error_code"], 0) + 1
         elif kind == "exec_begin":
             _, t, arms = item
             self._exec_origin_ns = t
@@ -675,8 +715,9 @@ class RunRecorder:
 
     Producers (any thread; never block): ``record_problem``,
     ``on_iteration`` (the solver's callback), ``record_plan``, ``begin_execution``,
-    ``end_execution`` and the executor's observer methods ``on_event``, ``on_command``,
-    ``on_state``, ``on_check``. Each appends one tuple to a bounded deque (drops are counted).
+    ``end_execution``, ``record_service_request`` / ``record_service_reply`` (the remote-control
+    service) and the executor's observer methods ``on_event``, ``on_command``, ``on_state``,
+    ``on_check``. Each appends one tuple to a bounded deque (drops are counted).
 
     ``writer="thread"``: a writer thread in this process runs ``WriterCore`` (used for plans:
     nothing time-critical runs next to it). ``writer="process"`` (used for executions): a
@@ -790,6 +831,17 @@ class RunRecorder:
 
     def on_check(self, report) -> None:
         self._put(("check", time.monotonic_ns(), report))
+
+    def record_service_request(self, request_id: str, service: str, key_expr: str, body: bytes) -> None:
+        """A request to the remote-control service (``/ilqarm/service/request``)."""
+        self._put(("srv_request", time.monotonic_ns(),
+                   service_request_message(request_id, service, key_expr, body)))
+
+    def record_service_reply(self, request_id: str, service: str, reply: dict[str, Any],
+                             latency_s: float) -> None:
+        """The service's reply to a request (``/ilqarm/service/reply``)."""
+        self._put(("srv_reply", time.monotonic_ns(),
+                   service_reply_message(request_id, service, reply, latency_s)))
 
     def begin_execution(self, arm_names: Sequence[str]) -> None:
         self._put(("exec_begin", time.monotonic_ns(), tuple(arm_names)))
@@ -923,6 +975,7 @@ class RunRecorder:
             "plan": plan_info or None,
             "execution": result_info or None,
             "checks": stats.get("checks", []),
+            "service": stats.get("service") if (stats.get("service") or {}).get("requests") else None,
             "events": stats.get("events", []),
             "tracking_error": stats.get("tracking"),
             "messages": dict(sorted(counts.items())),

@@ -204,6 +204,30 @@ float64 retime_factor
 string result_json
 """, _STD_DEPS)
 
+SERVICE_REQUEST = _with_deps("""
+# A request to the remote-control service (ilqarm serve), as it arrived (ilqarm_exec.service).
+std_msgs/Header header   # stamp: execution time during an execution, else 0
+string request_id        # the service's id of this request (replies carry the same)
+string service           # plan, execute, run, cancel, stop, status
+string key_expr          # the query's key expression
+uint32 size              # payload bytes
+string body              # the payload as UTF-8 (invalid bytes escaped), cut at 64 KiB
+bool truncated           # body was cut
+""", _STD_DEPS)
+
+SERVICE_REPLY = _with_deps("""
+# The service's reply to one request (ilqarm_exec.service).
+std_msgs/Header header   # stamp: execution time during an execution, else 0
+string request_id
+string service
+bool ok
+string error_code        # empty when ok; busy, bad_request, too_large, bad_problem, ...
+string error_message
+float64 latency_s        # request received -> reply sent
+string reply_json        # the reply, cut at 64 KiB
+bool truncated
+""", _STD_DEPS)
+
 SCHEMAS: dict[str, str] = {
     "sensor_msgs/msg/JointState": JOINT_STATE,
     "tf2_msgs/msg/TFMessage": TF_MESSAGE,
@@ -214,6 +238,8 @@ SCHEMAS: dict[str, str] = {
     "ilqarm_msgs/msg/ExecutionEvent": EXECUTION_EVENT,
     "ilqarm_msgs/msg/TrackingError": TRACKING_ERROR,
     "ilqarm_msgs/msg/ExecutionResult": EXECUTION_RESULT,
+    "ilqarm_msgs/msg/ServiceRequest": SERVICE_REQUEST,
+    "ilqarm_msgs/msg/ServiceReply": SERVICE_REPLY,
 }
 
 # --- topics ------------------------------------------------------------------------------------
@@ -225,6 +251,8 @@ TOPIC_CHECK = "/ilqarm/execution/check"
 TOPIC_EVENTS = "/ilqarm/execution/events"
 TOPIC_TRACKING = "/ilqarm/execution/tracking_error"
 TOPIC_RESULT = "/ilqarm/execution/result"
+TOPIC_SERVICE_REQUEST = "/ilqarm/service/request"
+TOPIC_SERVICE_REPLY = "/ilqarm/service/reply"
 TOPIC_TF_PLANNED = "/ilqarm/planned/tf"
 TOPIC_TF_COMMANDED = "/ilqarm/commanded/tf"
 TOPIC_TF_MEASURED = "/tf"
