@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+
 
 @dataclass
 class LQGame:
@@ -35,6 +37,9 @@ class LQGame:
     l: np.ndarray
     R: np.ndarray
     r: np.ndarray
+    # Set when A, B are the arms' double integrator (``dynamics.system_matrices`` with this
+    # dt, 6 controls per player): small games then take the compiled, structured recursion.
+    double_integrator_dt: float | None = None
 
     @property
     def horizon(self) -> int:
@@ -59,7 +64,41 @@ def _at(M: np.ndarray, t: int, ndim: int) -> np.ndarray:
     return M[t] if M.ndim == ndim + 1 else M
 
 
+# Up to this many players the compiled recursion (kernels.py) is faster than the dense numpy
+# one below; with more, the dense products' BLAS calls win (measured: 3x faster for 2 arms,
+# 1.25x for 3, 0.7x for 4; see BENCHMARKS.md).
+STRUCTURED_MAX_PLAYERS = 3
+
+
 def solve_lq_game(game: LQGame) -> LQStrategy:
+    """Feedback Nash strategies of ``game`` (see the module docstring)."""
+    if game.double_integrator_dt is not None and game.n_players <= STRUCTURED_MAX_PLAYERS:
+        strategy = _solve_double_integrator(game)
+        if strategy is not None:
+            return strategy
+    return _solve_dense(game)
+
+
+def _solve_double_integrator(game: LQGame) -> LQStrategy | None:
+    """The compiled recursion for the arms' double integrator; None if a step is singular."""
+    T, N = game.horizon, game.n_players
+    n, m = game.Q.shape[-1], kernels.DOF
+    if game.R.ndim == 4:  # own-only form -> general form with empty cross terms
+        idx = np.arange(N)
+        R, r = np.zeros((T, N, N, m, m)), np.zeros((T, N, N, m))
+        R[:, idx, idx], r[:, idx, idx] = game.R, game.r
+        cross = False
+    else:
+        R, r, cross = np.ascontiguousarray(game.R), np.ascontiguousarray(game.r), True
+    P, alpha = np.empty((T, N * m, n)), np.empty((T, N * m))
+    Z, zeta = np.empty((N, n, n)), np.empty((N, n))
+    ok = kernels.double_integrator_riccati(
+        float(game.double_integrator_dt), np.ascontiguousarray(game.Q, dtype=float),
+        np.ascontiguousarray(game.l, dtype=float), R, r, cross, P, alpha, Z, zeta)
+    return LQStrategy(P, alpha, Z, zeta) if ok else None
+
+
+def _solve_dense(game: LQGame) -> LQStrategy:
     T, N = game.horizon, game.n_players
     n = game.Q.shape[-1]
     nm = game.B.shape[-1]

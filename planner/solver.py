@@ -22,6 +22,7 @@ import numpy as np
 from .collision import CellCollision
 from .costs import CostEvaluation, CostWeights, GameCost
 from .dynamics import join_state, rest_to_rest_profile, rollout_open_loop, split_state, system_matrices
+from .kernels import double_integrator_rollout
 from .lq_game import LQStrategy, solve_lq_game
 from .plan import Plan
 from .problem import Problem
@@ -110,17 +111,10 @@ def initial_controls(problem: Problem, name: str) -> np.ndarray:
 
 
 def _rollout(strategy: LQStrategy, X: np.ndarray, U: np.ndarray, eta: float,
-             A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    T = U.shape[0]
+             dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The feedback strategies with the feed-forward scaled by eta, on the true dynamics."""
     Xn, Un = np.empty_like(X), np.empty_like(U)
-    x = X[0].copy()
-    Xn[0] = x
-    P, alpha = strategy.P, strategy.alpha
-    for t in range(T):
-        u = U[t] - P[t] @ (x - X[t]) - eta * alpha[t]
-        Un[t] = u
-        x = A @ x + B @ u
-        Xn[t + 1] = x
+    double_integrator_rollout(dt, strategy.P, strategy.alpha, X, U, eta, Xn, Un)
     return Xn, Un
 
 
@@ -169,6 +163,7 @@ class ILQGameSolver:
         ev = self.cost.evaluate(X, U, derivatives)
         if ev.game is not None:
             ev.game.A, ev.game.B = self.A, self.B
+            ev.game.double_integrator_dt = self.problem.dt
         return ev
 
     def _knot_feasible(self, X: np.ndarray, ev: CostEvaluation) -> bool:
@@ -235,7 +230,7 @@ class ILQGameSolver:
             eta, accepted, change = o.initial_step, None, None
             q_old, _ = split_state(X, N)
             for _ in range(o.line_search_steps):
-                Xn, Un = _rollout(strategy, X, U, eta, self.A, self.B)
+                Xn, Un = _rollout(strategy, X, U, eta, p.dt)
                 if change is None:
                     # Convergence is judged on the full LQ step, not on the step the line
                     # search kept: a short accepted step says nothing about stationarity.

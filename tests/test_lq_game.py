@@ -258,3 +258,74 @@ def test_a_wrong_strategy_is_not_a_best_response(rng):
     assert np.abs(grad).max() > 1e-2
     better = _player_cost(game, 0, *_closed_loop(game, strat, x0, 0, -1e-3 * grad))
     assert better < base
+
+
+# --- the compiled recursion for the arms' double integrator -----------------------------------
+
+def double_integrator_game(rng, N: int, T: int, cross: bool, dt: float = 0.1) -> LQGame:
+    """A random game on the N-arm double integrator (6 controls per arm), flagged so that
+    solve_lq_game takes the structured, compiled recursion."""
+    from planner.dynamics import system_matrices
+
+    n, m = 12 * N, 6
+    A, B = system_matrices(N, dt)
+    game = random_game(rng, n, m, N, T, cross=cross)
+    Q = game.Q * 1e2  # the planner's costs are large against the controls'
+    return LQGame(A=A, B=B, Q=Q, l=game.l * 10, R=game.R, r=game.r,
+                  double_integrator_dt=dt)
+
+
+@pytest.mark.parametrize("N, cross", [(1, False), (2, False), (2, True), (3, True)])
+def test_structured_recursion_equals_dense_and_is_a_nash_equilibrium(rng, N, cross):
+    from planner import lq_game
+
+    game = double_integrator_game(rng, N, 12, cross)
+    if not cross:
+        game = own_only(game)
+    game.double_integrator_dt = 0.1
+    fast = lq_game._solve_double_integrator(game)
+    dense = lq_game._solve_dense(game)
+    assert fast is not None
+    for field in ("P", "alpha", "Z", "zeta"):
+        a, b = getattr(fast, field), getattr(dense, field)
+        np.testing.assert_allclose(a, b, atol=1e-9 * (1 + np.abs(b).max()), rtol=0)
+    general = game
+    if not cross:  # best_response reads the general form
+        idx = np.arange(N)
+        R = np.zeros(game.R.shape[:2] + (N,) + game.R.shape[2:])
+        r = np.zeros(game.r.shape[:2] + (N,) + game.r.shape[2:])
+        R[:, idx, idx], r[:, idx, idx] = game.R, game.r
+        general = LQGame(A=game.A, B=game.B, Q=game.Q, l=game.l, R=R, r=r)
+    for i in range(N):
+        K, k, _, _ = best_response(general, fast.P, fast.alpha, i)
+        rows = slice(6 * i, 6 * (i + 1))
+        np.testing.assert_allclose(fast.P[:, rows], K, atol=1e-8 * (1 + np.abs(K).max()), rtol=0)
+        np.testing.assert_allclose(fast.alpha[:, rows], k, atol=1e-8 * (1 + np.abs(k).max()), rtol=0)
+
+
+def test_structured_recursion_reports_a_singular_system():
+    from planner import lq_game
+
+    N, T = 2, 3
+    game = LQGame(A=np.empty(0), B=np.empty(0), Q=np.zeros((T + 1, N, 24, 24)),
+                  l=np.zeros((T + 1, N, 24)), R=np.zeros((T, N, 6, 6)), r=np.zeros((T, N, 6)),
+                  double_integrator_dt=0.1)
+    assert lq_game._solve_double_integrator(game) is None  # zero Hessians: no unique solution
+
+
+def test_strategy_rollout_follows_the_dynamics(rng):
+    from planner.dynamics import system_matrices
+    from planner.kernels import double_integrator_rollout
+
+    N, T, dt = 2, 7, 0.1
+    A, B = system_matrices(N, dt)
+    P, alpha = rng.normal(size=(T, 12, 24)), rng.normal(size=(T, 12))
+    X, U = rng.normal(size=(T + 1, 24)), rng.normal(size=(T, 12))
+    Xn, Un = np.empty_like(X), np.empty_like(U)
+    double_integrator_rollout(dt, P, alpha, X, U, 0.5, Xn, Un)
+    x = X[0]
+    for t in range(T):  # the same rollout with dense matrices
+        u = U[t] - P[t] @ (x - X[t]) - 0.5 * alpha[t]
+        np.testing.assert_allclose(Un[t], u, atol=1e-12)
+        x = A @ x + B @ u
+        np.testing.assert_allclose(Xn[t + 1], x, atol=1e-12)

@@ -1,0 +1,216 @@
+"""Compiled inner loops (numba) of the ILQ game for the arms' double-integrator dynamics.
+
+The Riccati recursion and the strategy rollout are sequential in time with small matrices
+(24 x 24 for two arms), where numpy's per-call overhead costs as much as the arithmetic. Here
+they are plain loops that also use the structure of the dynamics: with the state ordered
+[q_1, qd_1, ..., q_N, qd_N] and ``q' = q + dt qd + h u``, ``qd' = qd + dt u`` (h = dt^2 / 2),
+products with A and B are row/column additions instead of dense matrix products. That cuts
+the arithmetic of one backward step by about three times against the dense recursion
+(``lq_game.solve_lq_game``, which remains the general solver and the reference in the tests).
+
+Notation as in ``lq_game``: player i's value function is 1/2 dx'Z_i dx + zeta_i'dx; with
+G = B'Z_i, H = B'Z_i B, GA = B'Z_i A and g = B'zeta_i, the stacked first-order conditions of
+all players are solved for [P | alpha], and
+
+    Z_i  <- A'Z_i A + Q_i + P'(H P - GA) - GA'P + sum_j P_j'R_ij P_j
+    zeta <- A'zeta_i + l_i - GA'alpha - P'(g - H alpha) + sum_j P_j'(R_ij alpha_j - r_ij)
+
+which is F'Z_i F, F'(zeta_i + Z_i beta) for the closed loop F = A - B P, beta = -B alpha,
+expanded so that only structured products remain.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+DOF = 6  # joints per arm (the state of arm k is [q_k, qd_k], 12 entries)
+
+
+@njit(cache=True)
+def lu_solve_inplace(S: np.ndarray, rhs: np.ndarray) -> bool:
+    """Solve S X = rhs by Gaussian elimination with partial pivoting, in place (rhs <- X).
+
+    numpy.linalg cannot be called from compiled code without SciPy; the systems here are
+    small (6 N unknowns). Returns False when S is singular (a zero pivot), leaving garbage.
+    """
+    k, c = S.shape[0], rhs.shape[1]
+    for j in range(k):
+        p, best = j, abs(S[j, j])
+        for i in range(j + 1, k):
+            if abs(S[i, j]) > best:
+                best, p = abs(S[i, j]), i
+        if not best > 0.0:  # zero or NaN
+            return False
+        if p != j:
+            for q in range(k):
+                S[j, q], S[p, q] = S[p, q], S[j, q]
+            for q in range(c):
+                rhs[j, q], rhs[p, q] = rhs[p, q], rhs[j, q]
+        inv = 1.0 / S[j, j]
+        for i in range(j + 1, k):
+            f = S[i, j] * inv
+            if f != 0.0:
+                for q in range(j + 1, k):
+                    S[i, q] -= f * S[j, q]
+                for q in range(c):
+                    rhs[i, q] -= f * rhs[j, q]
+    for j in range(k - 1, -1, -1):
+        inv = 1.0 / S[j, j]
+        for q in range(c):
+            s = rhs[j, q]
+            for i in range(j + 1, k):
+                s -= S[j, i] * rhs[i, q]
+            rhs[j, q] = s * inv
+    return True
+
+
+@njit(cache=True, fastmath=True)
+def double_integrator_riccati(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray,
+                              r: np.ndarray, cross: bool, P_out: np.ndarray, a_out: np.ndarray,
+                              Z: np.ndarray, zeta: np.ndarray) -> bool:
+    """Feedback Nash strategies of the N-arm double-integrator LQ game.
+
+    Q (T+1, N, n, n), l (T+1, N, n); R (T, N, N, 6, 6), r (T, N, N, 6) in the general form
+    (``cross`` False: only R[t, i, i] / r[t, i, i] are read). Outputs P_out (T, 6N, n),
+    a_out (T, 6N) and the value functions at t = 0 in Z (N, n, n), zeta (N, n).
+    Returns False if a step's first-order conditions are singular.
+    """
+    T, N, n = P_out.shape[0], Q.shape[1], Q.shape[2]
+    nm = DOF * N
+    h = 0.5 * dt * dt
+    Z[:] = Q[T]
+    zeta[:] = l[T]
+    G = np.empty((N, nm, n))
+    GA = np.empty((N, nm, n))
+    H = np.empty((N, nm, nm))
+    g = np.empty((N, nm))
+    S = np.empty((nm, nm))
+    sol = np.empty((nm, n + 1))
+    W = np.empty((nm, n))
+    Ha = np.empty(nm)
+    RPa = np.empty((DOF, n + 1))
+    qrow = np.empty(nm, np.int64)  # state index of control c's joint position
+    for c in range(nm):
+        qrow[c] = c + DOF * (c // DOF)
+    for t in range(T - 1, -1, -1):
+        for i in range(N):
+            Zi = Z[i]
+            for c in range(nm):
+                qc = qrow[c]
+                for b in range(n):
+                    G[i, c, b] = h * Zi[qc, b] + dt * Zi[qc + DOF, b]
+                g[i, c] = h * zeta[i, qc] + dt * zeta[i, qc + DOF]
+            for c in range(nm):
+                for c2 in range(nm):
+                    q2 = qrow[c2]
+                    H[i, c, c2] = h * G[i, c, q2] + dt * G[i, c, q2 + DOF]
+                for b in range(n):
+                    GA[i, c, b] = G[i, c, b]
+                for c2 in range(nm):
+                    q2 = qrow[c2]
+                    GA[i, c, q2 + DOF] += dt * G[i, c, q2]
+            for a in range(DOF):  # player i's first-order conditions
+                c = DOF * i + a
+                for c2 in range(nm):
+                    S[c, c2] = H[i, c, c2]
+                for b in range(DOF):
+                    S[c, DOF * i + b] += R[t, i, i, a, b]
+                for b in range(n):
+                    sol[c, b] = GA[i, c, b]
+                sol[c, n] = g[i, c] + r[t, i, i, a]
+        if not lu_solve_inplace(S, sol):
+            return False
+        for c in range(nm):
+            for b in range(n):
+                P_out[t, c, b] = sol[c, b]
+            a_out[t, c] = sol[c, n]
+        for i in range(N):
+            Zi = Z[i]
+            # W = H P - GA, Ha = H alpha
+            for c in range(nm):
+                for b in range(n):
+                    W[c, b] = -GA[i, c, b]
+                s = 0.0
+                for c2 in range(nm):
+                    hc = H[i, c, c2]
+                    for b in range(n):
+                        W[c, b] += hc * sol[c2, b]
+                    s += hc * sol[c2, n]
+                Ha[c] = s
+            # zeta <- A'zeta + l - GA'alpha - P'(g - H alpha)  (uses the old zeta only)
+            for k in range(N):
+                for a in range(DOF):
+                    zeta[i, DOF * (2 * k + 1) + a] += dt * zeta[i, DOF * 2 * k + a]
+            for b in range(n):
+                zeta[i, b] += l[t, i, b]
+            for c in range(nm):
+                al, coef = sol[c, n], g[i, c] - Ha[c]
+                for b in range(n):
+                    zeta[i, b] -= GA[i, c, b] * al + sol[c, b] * coef
+            # Z <- A'Z A + Q, in place: columns qd_k += dt q_k, then rows
+            for k in range(N):
+                for a in range(DOF):
+                    qc = DOF * 2 * k + a
+                    for b in range(n):
+                        Zi[b, qc + DOF] += dt * Zi[b, qc]
+            for k in range(N):
+                for a in range(DOF):
+                    qc = DOF * 2 * k + a
+                    for b in range(n):
+                        Zi[qc + DOF, b] += dt * Zi[qc, b]
+            # upper triangle: + Q + P'W - GA'P
+            for a in range(n):
+                for b in range(a, n):
+                    Zi[a, b] += Q[t, i, a, b]
+            for c in range(nm):
+                for a in range(n):
+                    pa, ga = sol[c, a], GA[i, c, a]
+                    for b in range(a, n):
+                        Zi[a, b] += pa * W[c, b] - ga * sol[c, b]
+            # control cost terms: sum_j P_j'R_ij P_j and P_j'(R_ij alpha_j - r_ij)
+            for j in range(N):
+                if j != i and not cross:
+                    continue
+                c0 = DOF * j
+                for a in range(DOF):
+                    for b in range(n + 1):
+                        s = 0.0
+                        for k in range(DOF):
+                            s += R[t, i, j, a, k] * sol[c0 + k, b]
+                        RPa[a, b] = s
+                    RPa[a, n] -= r[t, i, j, a]
+                for k in range(DOF):
+                    for a in range(n):
+                        pa = sol[c0 + k, a]
+                        for b in range(a, n):
+                            Zi[a, b] += pa * RPa[k, b]
+                        zeta[i, a] += pa * RPa[k, n]
+            for a in range(n):
+                for b in range(a):
+                    Zi[a, b] = Zi[b, a]
+    return True
+
+
+@njit(cache=True, fastmath=True)
+def double_integrator_rollout(dt: float, P: np.ndarray, alpha: np.ndarray, X: np.ndarray,
+                              U: np.ndarray, eta: float, Xn: np.ndarray, Un: np.ndarray) -> None:
+    """Roll out u = U - P (x - X) - eta alpha on the true dynamics into Xn (T+1, n), Un (T, 6N)."""
+    T, nm = U.shape
+    n = X.shape[1]
+    h = 0.5 * dt * dt
+    dx = np.empty(n)
+    Xn[0] = X[0]
+    for t in range(T):
+        for b in range(n):
+            dx[b] = Xn[t, b] - X[t, b]
+        for c in range(nm):
+            s = U[t, c] - eta * alpha[t, c]
+            for b in range(n):
+                s -= P[t, c, b] * dx[b]
+            Un[t, c] = s
+        for c in range(nm):
+            qc = c + DOF * (c // DOF)
+            u = Un[t, c]
+            Xn[t + 1, qc] = Xn[t, qc] + dt * Xn[t, qc + DOF] + h * u
+            Xn[t + 1, qc + DOF] = Xn[t, qc + DOF] + dt * u
