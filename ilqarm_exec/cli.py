@@ -3,10 +3,13 @@
     ilqarm plan PROBLEM.toml --out plan.json     plan one problem (.toml or .json)
     ilqarm plan PROBLEMS_DIR --out PLANS_DIR     plan every *.toml / *.json in a directory
     ilqarm scenarios SCENARIO --count N --seed S --out DIR
-    ilqarm bench [--scenarios ...] [--count 250] [--seed 0] [--variants ...] [--out bench-out]
+    ilqarm bench [--scenarios ...] [--count 250] [--seed 0] [--out bench-out]   the strategy
+    ilqarm bench --variants full,no_self_collision,...   the pure ILQ game's ablations
     ilqarm logs list | show RUN | recover RUN     recorded runs (logs/<UTC time>-<name>/)
     ilqarm replay RUN [--execute]                 Rerun view of a run's MCAP, or re-execute its plan
-    ilqarm bench --planners ilq,rrtconnect,rrtstar,chomp,br-chomp [--rrtstar-time 5] ...
+    ilqarm bench --planners strategy,ilq,rrtconnect,rrtstar,chomp,br-chomp [--rrtstar-time 5] ...
+    ilqarm serve [--cell CELL]                    the cell's remote-control service (docs/remote.md)
+    ilqarm remote plan|execute|run|cancel|stop|status|watch ...   its client
 
 Exit codes: 0 success (every problem solved), 1 internal error, 2 bad input (a problem file or
 an argument; nothing is written for that problem), 3 not solved (the best plan found is still
@@ -43,7 +46,9 @@ PROBLEM_SUFFIXES = (".toml", ".json")
 # planner.scenarios.SCENARIOS and planner.bench.VARIANTS (a test checks they agree).
 SCENARIO_NAMES = ("ring2", "ring3", "ring4", "ring2_obs", "cell", "cell_obs")
 VARIANT_NAMES = ("full", "no_self_collision", "pseudo_huber", "running_goal")
-PLANNER_NAMES = ("ilq", "rrtconnect", "rrtstar", "chomp", "br-chomp")  # planner.baselines.PLANNERS
+PLANNER_NAMES = ("strategy", "ilq", "rrtconnect", "rrtstar", "chomp", "br-chomp")  # planner.baselines.PLANNERS
+# What ``plan`` / ``run`` plan with: the strategy (default; planner.strategy) or the pure ILQ game.
+PLAN_ROUTES = ("strategy", "ilq")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,6 +114,28 @@ def _planner_options(args):
     return PlannerOptions.variant(args.variant, **overrides), overrides
 
 
+def planner_for(args):
+    """(plan function ``fn(problem, options, on_iteration)``, options) for ``plan`` / ``run``:
+    the strategy (``--planner strategy``, default) around the game configured by ``--variant``
+    (``--max-iterations``: the first stage's budget; ``--time-limit``: all stages), or the pure
+    ILQ game (``--planner ilq``)."""
+    from dataclasses import replace
+
+    game, overrides = _planner_options(args)
+    if getattr(args, "planner", "strategy") == "ilq":
+        from planner.solver import plan
+
+        return plan, game
+    from planner.strategy import StrategyOptions, plan
+
+    options = StrategyOptions(game=game)  # the stages set the game's budgets
+    if "max_iterations" in overrides:
+        options = replace(options, game_iterations=overrides["max_iterations"])
+    if "time_limit" in overrides:
+        options = replace(options, time_limit=overrides["time_limit"])
+    return plan, options
+
+
 def _add_planner_arguments(p: argparse.ArgumentParser, variant: bool) -> None:
     p.add_argument("--max-iterations", type=_positive_int, default=None,
                    help="iteration limit (default: the planner's, 200)")
@@ -117,6 +144,9 @@ def _add_planner_arguments(p: argparse.ArgumentParser, variant: bool) -> None:
     if variant:
         p.add_argument("--variant", choices=VARIANT_NAMES, default="full",
                        help="planner configuration (the paper's ablations; default: full)")
+        p.add_argument("--planner", choices=PLAN_ROUTES, default="strategy",
+                       help="strategy (default): the ILQ game, then a game warm-started from an "
+                            "RRT-Connect path, then that path; ilq: the ILQ game alone")
 
 
 class ProgressBar:
@@ -191,14 +221,15 @@ def _summary_line(name: str, plan, out: Path) -> str:
     return line
 
 
-def _plan_one(path: Path, out: Path, options, record: tuple[Path | None, bool] | None = None) -> int:
-    """Load, plan and save one problem; returns its exit code (prints its summary line).
+def _plan_one(path: Path, out: Path, planner, record: tuple[Path | None, bool] | None = None) -> int:
+    """Load, plan and save one problem with ``planner`` = (plan function, options) from
+    ``planner_for``; returns its exit code (prints its summary line).
 
     ``record``: (log root, batch) to record the run (see ``ilqarm_exec.recording``): a folder
     ``<root>/<UTC time>-<name>/``, or ``<root>/<stem>/`` inside a batch folder; None: not recorded."""
     from planner.problem import ProblemError, load_problem
-    from planner.solver import plan as run_planner
 
+    run_planner, options = planner
     try:
         problem = load_problem(path)
     except ProblemError as exc:
@@ -248,11 +279,11 @@ def _plan_one(path: Path, out: Path, options, record: tuple[Path | None, bool] |
 def cmd_plan(args) -> int:
     from .recording import sigterm_as_interrupt
 
-    options, _ = _planner_options(args)
+    planner = planner_for(args)
     src: Path = args.problem
     with sigterm_as_interrupt():  # SIGTERM finalizes the recording like Ctrl-C
         if src.is_dir():
-            return _plan_dir(src, args.out, options, args)
+            return _plan_dir(src, args.out, planner, args)
         if not src.exists():
             _err(f"{src}: no such file or directory")
             return EXIT_BAD_INPUT
@@ -260,10 +291,10 @@ def cmd_plan(args) -> int:
         if out.is_dir() or str(args.out).endswith(("/", os.sep)):
             out = out / f"{src.stem}.json"
         record = None if getattr(args, "no_record", False) else (getattr(args, "log_dir", None), False)
-        return _plan_one(src, out, options, record)
+        return _plan_one(src, out, planner, record)
 
 
-def _plan_dir(src: Path, out_dir: Path, options, args=None) -> int:
+def _plan_dir(src: Path, out_dir: Path, planner, args=None) -> int:
     files = sorted(f for f in src.iterdir()
                    if f.is_file() and f.suffix.lower() in PROBLEM_SUFFIXES)
     if not files:
@@ -287,7 +318,7 @@ def _plan_dir(src: Path, out_dir: Path, options, args=None) -> int:
             code = EXIT_BAD_INPUT
         else:
             seen[f.stem] = f
-            code = _plan_one(f, out_dir / f"{f.stem}.json", options, record)
+            code = _plan_one(f, out_dir / f"{f.stem}.json", planner, record)
         codes[code] = codes.get(code, 0) + 1
     n = len(files)
     print(f"{n} problem(s): {codes.get(EXIT_OK, 0)} solved, {codes.get(EXIT_UNSOLVED, 0)} not "
@@ -373,15 +404,15 @@ def add_bench(subparsers) -> None:
     p.add_argument("--count", "-n", type=_positive_int, default=250,
                    help="instances per scenario (default 250, the paper's)")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
-    p.add_argument("--variants", type=_csv_list(VARIANT_NAMES, "variant"),
-                   default=list(VARIANT_NAMES),
-                   help=f"comma-separated planner variants (default: all: {','.join(VARIANT_NAMES)})")
+    p.add_argument("--variants", type=_csv_list(VARIANT_NAMES, "variant"), default=None,
+                   help="benchmark the pure ILQ game's variants (the paper's ablations) instead "
+                        f"of planners: comma-separated from {','.join(VARIANT_NAMES)} or 'all'")
     p.add_argument("--planners", type=_csv_list(PLANNER_NAMES, "planner"), default=None,
-                   help="compare planners instead of ILQ variants (the paper's Table I): "
+                   help="planners to compare (the paper's Table I; default: strategy): "
                         f"comma-separated from {','.join(PLANNER_NAMES)} or 'all'; every planner "
                         "runs on the same instances with the same --time-limit and is judged by "
-                        "the same validator. Also writes baselines.md, instances.csv and "
-                        "baselines.png (SR and PT per scenario)")
+                        "the same validator. Also writes baselines.md, routes.md (the share of "
+                        "plans from each route), instances.csv and baselines.png")
     p.add_argument("--rrtstar-time", type=_positive_float, default=5.0, metavar="SECONDS",
                    help="RRT* planning time (anytime; the paper used 15 s; default 5)")
     p.add_argument("--out", "-o", type=Path, default=Path("bench-out"),
@@ -464,6 +495,8 @@ def cmd_bench(args) -> int:
 
     out.mkdir(parents=True, exist_ok=True)
     planners = getattr(args, "planners", None)
+    if not planners and not args.variants:
+        planners = ["strategy"]  # the default planner
     with (out / "instances.jsonl").open("w") as jsonl:
         if planners:
             planner_settings = {"time_limit": args.time_limit or 120.0,
@@ -502,7 +535,12 @@ def cmd_bench(args) -> int:
         from planner.baselines import report
 
         baseline = report.format_baseline_table(rows)
+        routes = bench.format_routes(rows)
         print(baseline, flush=True)
+        print(routes, flush=True)
+        (out / "routes.md").write_text(
+            header + routes + "\nShare (%) of instances solved by each route (Plan.route; "
+            "unsolved: not solved).\n")
         (out / "baselines.md").write_text(
             header + baseline + "\nSR: success rate (judged by the shared validator). PT: mean "
             "planning time over successes. PL: mean joint-space path length (rad, all arms) over "
@@ -511,7 +549,7 @@ def cmd_bench(args) -> int:
         report.write_instances_csv(results, out / "instances.csv")
         report.plot_sr_pt(rows, out / "baselines.png",
                           title=f"{args.count} INSTANCES PER SCENARIO, SEED {args.seed}")
-        written += ", baselines.md, instances.csv, baselines.png"
+        written += ", baselines.md, routes.md, instances.csv, baselines.png"
     print(table, end="", flush=True)
     (out / "table.md").write_text(header + table + legend)
     bench.write_csv(rows, out / "results.csv")
@@ -525,9 +563,10 @@ def cmd_bench(args) -> int:
 
 from .cli_logs import add_logs, add_replay  # noqa: E402 - imports lazily
 from .cli_motion import add_bench_exec, add_execute, add_run, add_sim  # noqa: E402 - imports lazily
+from .cli_remote import add_remote, add_serve  # noqa: E402 - imports lazily
 
 SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run,
-                               add_bench_exec, add_logs, add_replay]
+                               add_bench_exec, add_logs, add_replay, add_serve, add_remote]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -236,6 +236,9 @@ def add_run(subparsers) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="the run folder: plan.json, execution.json, run.mcap, run.rrd, summary.json "
                         "(default <log dir>/<UTC time>-<name>/)")
+    p.add_argument("--planner", choices=("strategy", "ilq"), default="strategy",
+                   help="strategy (default): the ILQ game, then a game warm-started from an "
+                        "RRT-Connect path, then that path; ilq: the ILQ game alone")
     _add_recording_arguments(p, out=False)
     _add_executor_arguments(p)
     p.set_defaults(func=cmd_run)
@@ -245,7 +248,7 @@ def cmd_run(args) -> int:
     from hw_adapters import zenoh_session
     from planner.problem import ProblemError, load_problem
     from planner.scenarios import load_cell
-    from planner.solver import PlannerOptions, plan as run_planner
+    from .cli import planner_for
     from .motion import DEFAULT_CELL, DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell
     from .recording import new_run_dir
 
@@ -263,7 +266,7 @@ def cmd_run(args) -> int:
         return EXIT_BAD_INPUT
     out_dir = new_run_dir(problem.name, args.log_dir, args.out)
     args.result_out = out_dir / "execution.json"
-    options = PlannerOptions()
+    run_planner, options = planner_for(argparse.Namespace(variant="full", planner=args.planner))
     with recording(None if args.no_record else out_dir, problem.name, "run",
                    rt_priority=_forwarder_priority(args)) as recorder:
         print(f"planning {problem.name!r}: {problem.n_arms} arms, {problem.horizon:g} s ...", flush=True)

@@ -11,6 +11,9 @@ Metrics per (scenario, variant), as in the paper's Tables I and II:
 * ``PL/SL`` -- mean over successful instances of the path length divided by the straight-line
   joint distance from start to goal summed over arms (per-instance path quality);
 * ``iters`` -- mean iterations over all instances;
+* ``routes`` -- how many plans each route produced (``Plan.route``: ``ilq:straight``,
+  ``ilq:rrt-warm``, ``rrt-smoothed``, ...; unsolved instances count as ``unsolved``), printed
+  as shares by ``format_routes``;
 * ``#CL`` -- number of instances whose final trajectory is not collision-free according to the
   planner's independent validator (``Plan.validation['collision_free']``); the paper's ablation
   column for the variant without the self-collision term. ``#SCL`` counts those where the
@@ -103,6 +106,7 @@ class InstanceResult:
     converged: bool
     message: str
     error: str = ""  # the planner raised: exception text (counted as a failure)
+    route: str = ""  # Plan.route: which stage of the planner produced the plan
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -147,7 +151,7 @@ def result_from_plan(scenario: str, variant: str, index: int, problem: Problem,
         pl_ratio=pl / sl if sl > 0 else float("nan"), collision_free=collision_free,
         self_collision=(not collision_free) and _contact_is_self(v),
         min_distance=float(min_d) if min_d is not None else float("nan"),
-        converged=bool(plan.converged), message=str(plan.message))
+        converged=bool(plan.converged), message=str(plan.message), route=str(plan.route))
 
 
 def failed_result(scenario: str, variant: str, index: int, problem: Problem, error: str,
@@ -274,7 +278,36 @@ def summarize_group(results: Sequence[InstanceResult]) -> dict[str, Any]:
         "PL_ratio": _mean([r.pl_ratio for r in ok]),
         "iterations": _mean([float(r.iterations) for r in results]),
         "errors": sum(1 for r in results if r.error),
+        "routes": route_counts(results),
     }
+
+
+UNSOLVED = "unsolved"
+
+
+def route_counts(results: Sequence[InstanceResult]) -> dict[str, int]:
+    """Plans per route (``Plan.route``) over successful instances, plus ``unsolved``."""
+    counts: dict[str, int] = {}
+    for r in results:
+        key = r.route if r.success else UNSOLVED
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def format_routes(rows: Sequence[dict[str, Any]]) -> str:
+    """Markdown: per (scenario, planner), the share (%) of instances each route solved."""
+    routes: list[str] = []
+    for row in rows:
+        routes += [k for k in row.get("routes", {}) if k not in routes and k != UNSOLVED]
+    routes = sorted(routes) + [UNSOLVED]
+    lines = ["| scenario | planner | N | " + " | ".join(f"{r} %" for r in routes) + " |",
+             "|---|---|---:|" + "---:|" * len(routes)]
+    for row in rows:
+        n, counts = row.get("n", 0), row.get("routes", {})
+        cells = [_fmt(100.0 * counts.get(r, 0) / n if n else float("nan"), 1) for r in routes]
+        lines.append(f"| {row.get('scenario', '')} | {row.get('variant', '')} | {n} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def summarize(results: Sequence[InstanceResult]) -> list[dict[str, Any]]:
@@ -345,7 +378,8 @@ def write_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> None:
         writer = csv.DictWriter(fh, fieldnames=keys)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
+            writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v)
+                                 else json.dumps(v, sort_keys=True) if isinstance(v, dict) else v)
                              for k, v in row.items()})
 
 

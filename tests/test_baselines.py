@@ -69,7 +69,8 @@ def check_plan(problem, plan):
 def test_registry_names_labels_and_cli_agree():
     from ilqarm_exec.cli import PLANNER_NAMES
 
-    assert planner_names() == PLANNER_NAMES == ("ilq", "rrtconnect", "rrtstar", "chomp", "br-chomp")
+    assert planner_names() == PLANNER_NAMES == ("strategy", "ilq", "rrtconnect", "rrtstar", "chomp",
+                                                "br-chomp")
     assert label("rrtstar") == "Centralized RRT*" and label("br-chomp") == "Best Response CHOMP"
     assert all(callable(get_planner(n)) for n in PLANNERS)
     with pytest.raises(ValueError, match="unknown planner 'rrt'"):

@@ -81,7 +81,7 @@ def test_plan_rejects_bad_problem(tmp_path, old, new, field):
 
 def test_plan_not_solved_writes_best_plan_and_exit_code_matches(tmp_path):
     out = tmp_path / "p.json"
-    r = ilqarm("plan", CROSS, "--out", out, "--max-iterations", "1", cwd=tmp_path)
+    r = ilqarm("plan", CROSS, "--out", out, "--planner", "ilq", "--max-iterations", "1", cwd=tmp_path)
     assert r.returncode in (0, 3), r.stderr
     data = check_plan_file(out)
     assert r.returncode == (0 if data["success"] else 3)

@@ -2,7 +2,9 @@
 
 Every planner is ``fn(problem, time_limit=..., **settings) -> Plan``:
 
-* ``ilq``        -- ILQ-Arm, the project's planner (``planner.solver.plan``, the ``full`` variant);
+* ``strategy``   -- the project's default planner (``planner.strategy.plan``): the ILQ game first,
+  then a game warm-started from an RRT-Connect path, then that path itself (issue 7);
+* ``ilq``        -- the pure ILQ game (``planner.solver.plan``, the ``full`` variant);
 * ``rrtconnect`` -- centralized RRT-Connect (OMPL) over the stacked joint space of all arms;
 * ``rrtstar``    -- centralized RRT* (OMPL), anytime: runs ``rrtstar_time`` seconds (paper: 15);
 * ``chomp``      -- centralized CHOMP over the composite state;
@@ -16,7 +18,7 @@ benchmark counts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -37,6 +39,16 @@ def _ilq(problem: Problem, time_limit: float = 120.0, max_iterations: int | None
     if max_iterations is not None:
         overrides["max_iterations"] = max_iterations
     return plan(problem, PlannerOptions.variant("full", **overrides))
+
+
+def _strategy(problem: Problem, time_limit: float = 120.0, max_iterations: int | None = None,
+              **_ignored) -> Plan:
+    from ..strategy import StrategyOptions, plan
+
+    options = StrategyOptions(time_limit=time_limit)
+    if max_iterations is not None:
+        options = replace(options, game_iterations=max_iterations)
+    return plan(problem, options)
 
 
 def _rrtconnect(problem: Problem, time_limit: float = 120.0, **settings) -> Plan:
@@ -75,6 +87,7 @@ class PlannerInfo:
 
 
 PLANNERS: dict[str, PlannerInfo] = {p.name: p for p in (
+    PlannerInfo("strategy", "ILQ-Arm strategy (game, RRT warm start, RRT path)", _strategy),
     PlannerInfo("ilq", "ILQ-Arm", _ilq),
     PlannerInfo("rrtconnect", "Centralized RRT-Connect", _rrtconnect),
     PlannerInfo("rrtstar", "Centralized RRT*", _rrtstar),
@@ -129,8 +142,9 @@ def judge(problem: Problem, plan: Plan, time_limit: float | None = None,
     validation["consistent"] = consistent
     validation["starts_at_start"] = start_ok
     validation["planner_verdict"] = bool(plan.success)
-    if "planner" in previous:
-        validation["planner"] = previous["planner"]
+    for key in ("planner", "strategy"):  # what the planner recorded about how it got there
+        if key in previous:
+            validation[key] = previous[key]
     plan.validation = validation
     plan.success = bool(report.valid and consistent and start_ok and in_time)
     return plan

@@ -1,0 +1,236 @@
+"""The planning strategy: the ILQ game first, a sampling-based path when the game gets stuck.
+
+Stages, in one time budget (``StrategyOptions.time_limit``):
+
+1. ``ilq:straight`` / ``ilq:retract`` -- the ILQ game from its default initializations
+   (``PlannerOptions.initializations``) in turn, each with at most ``game_iterations``
+   iterations. Most instances end here, exactly as the pure game would solve them (the same
+   iterates, the same plan).
+2. ``ilq:rrt-warm`` -- when the game has not reached a validated plan: a collision-free path
+   from RRT-Connect over the stacked joint space (``planner.sampling``, seeded per problem,
+   shortcut), timed onto the problem's knots (one rest-to-rest profile along the path, fitted to
+   constant accelerations: ``timing.retime_smooth``), and its controls are the game's initial
+   strategy, refined for ``warm_iterations`` iterations. The game keeps the path's homotopy
+   class (which side of each obstacle and of each other the arms pass) and shortens and smooths
+   it. Up to ``warm_starts`` sampling paths (different seeds, so possibly other homotopies) are
+   tried in turn.
+3. ``rrt-smoothed`` / ``rrt-polyline`` -- when the refinement does not validate either: the
+   sampling path itself, timed within the limits -- smoothly (``rrt-smoothed``) when that
+   motion validates, else rest-to-rest along every segment (``rrt-polyline``, exactly the
+   polyline the edge checks proved clear).
+
+Horizon: a sampling path that does not fit in the problem's horizon within the velocity and
+acceleration limits is timed at its own, longer duration (whole steps of the problem's dt) and
+refined by a game over that longer horizon. Plans of any length at the problem's dt are accepted
+by the validator, the benchmark's ``judge`` and the executor (a plan's duration is its number of
+steps times dt), so this only makes such plans longer than ``problem.horizon``; the plan's
+``validation['strategy']`` says so (``horizon_s``).
+
+Every plan leaving ``plan()`` has been validated by the same ``CellValidator`` settings
+(``PlannerOptions``: 1 cm clearance, limits, goal, rest); ``Plan.route`` names the stage that
+produced it and ``validation['strategy']`` lists every stage that ran (route, iterations,
+seconds, verdict). Nothing is random apart from the per-problem seeded sampling, so the same
+problem and options give the same plan.
+
+Hook into the solver: the stages reuse one ``ILQGameSolver`` per horizon and set its public
+``options`` (``max_iterations``, ``time_limit``, ``initializations``) before each ``solve``;
+the solver itself is unchanged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from .baselines.common import MotionChecker, Outcome, finish_plan
+from .baselines.timing import TimedPath, retime_smooth, retime_stop
+from .plan import Plan
+from .problem import Problem
+from .sampling import SampledPath, SamplingSettings, sample_path
+from .solver import ILQGameSolver, IterationRecord, PlannerOptions
+
+ROUTES = ("ilq:straight", "ilq:retract", "ilq:rrt-warm", "rrt-smoothed", "rrt-polyline")
+
+
+@dataclass(frozen=True)
+class StrategyOptions:
+    game: PlannerOptions = field(default_factory=PlannerOptions)  # weights, tolerances, validation
+    game_iterations: int = 50  # stage 1, per default initialization
+    warm_iterations: int = 60  # stage 2, per sampling path (0: no refinement, stage 3 directly)
+    warm_starts: int = 1  # sampling paths tried (seeds 0, 1, ...)
+    sampling: SamplingSettings = field(default_factory=SamplingSettings)
+    time_limit: float = 120.0  # s, all stages together (set-up included)
+    guide: bool = True  # grow the sampling trees along the game's best (failed) trajectory first
+
+
+@dataclass
+class StageRecord:
+    """What one stage did (``Plan.validation['strategy']['stages']``)."""
+
+    route: str
+    iterations: int
+    seconds: float
+    valid: bool
+    message: str
+    horizon_s: float
+    path: dict | None = None  # the sampling path's summary (stages 2 and 3)
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["seconds"] = round(self.seconds, 4)
+        return out
+
+
+class _IterationCounter:
+    """Forwards solver iterations with numbers that keep counting across stages."""
+
+    def __init__(self, callback: Callable[[IterationRecord], None] | None):
+        self.callback, self.offset = callback, 0
+
+    def __call__(self, record: IterationRecord) -> None:
+        if self.callback is not None:
+            self.callback(replace(record, iteration=record.iteration + self.offset))
+
+    def advance(self, iterations: int) -> None:
+        self.offset += iterations
+
+
+class StrategyPlanner:
+    """One problem's stages; ``plan()`` is the usual entry point."""
+
+    def __init__(self, problem: Problem, options: StrategyOptions | None = None,
+                 on_iteration: Callable[[IterationRecord], None] | None = None):
+        self.problem = problem
+        self.options = options or StrategyOptions()
+        self.started = time.perf_counter()
+        self.counter = _IterationCounter(on_iteration)
+        self.stages: list[StageRecord] = []
+        self._solvers: dict[int, ILQGameSolver] = {}
+        self.solver = self._solver(problem.steps)
+        self.checker = MotionChecker(problem, self.solver.cell, margin=self.options.sampling.margin)
+
+    # -----------------------------------------------------------------------------------------
+    def remaining(self) -> float:
+        return self.options.time_limit - (time.perf_counter() - self.started)
+
+    def _solver(self, steps: int) -> ILQGameSolver:
+        """The game over ``steps`` knots of the problem's dt (one solver per horizon)."""
+        if steps not in self._solvers:
+            p = self.problem
+            problem = p if steps == p.steps else replace(p, horizon=steps * p.dt)
+            self._solvers[steps] = ILQGameSolver(problem, self.options.game)
+        return self._solvers[steps]
+
+    def _game(self, steps: int, iterations: int, initial: np.ndarray | str, route: str | None,
+              path: SampledPath | None = None) -> Plan:
+        """Run the game with a budget of ``iterations`` from controls or a named initialization;
+        ``route`` None: the initialization's."""
+        solver = self._solver(steps)
+        named = isinstance(initial, str)
+        solver.options = replace(self.options.game, max_iterations=iterations,
+                                 time_limit=max(self.remaining(), 0.0),
+                                 initializations=(initial,) if named else ())
+        t0 = time.perf_counter()
+        result = solver.solve(self.counter, initial=None if named else initial)
+        self.counter.advance(result.iterations)
+        if route is not None:
+            result.route = route
+        self.stages.append(StageRecord(result.route, result.iterations, time.perf_counter() - t0,
+                                       result.success, result.message, steps * self.problem.dt,
+                                       path.summary() if path is not None else None))
+        return result
+
+    def _timed_path(self, path: SampledPath) -> tuple[str, TimedPath] | None:
+        """The sampling path timed: ('rrt-smoothed', smooth) when the smooth motion validates,
+        else ('rrt-polyline', rest-to-rest per segment), None if it cannot be timed."""
+        try:
+            smooth = retime_smooth(self.problem, path.waypoints)
+        except ValueError:
+            smooth = None
+        if smooth is not None and self._solver(smooth.steps).validator.validate(
+                smooth.q, smooth.qd, smooth.qdd).valid:
+            return "rrt-smoothed", smooth
+        try:
+            return "rrt-polyline", retime_stop(self.problem, path.waypoints)
+        except ValueError:
+            return None
+
+    def _sampled_plan(self, path: SampledPath) -> Plan | None:
+        t0 = time.perf_counter()
+        timed = self._timed_path(path)
+        if timed is None:
+            return None
+        route, tp = timed
+        plan = finish_plan(self.problem, route, Outcome(tp, converged=True,
+                                                        message=f"{route}: {len(path.waypoints)} waypoints"),
+                           self.started, self.options.time_limit,
+                           self._solver(tp.steps).validator)
+        self.stages.append(StageRecord(route, 0, time.perf_counter() - t0, plan.success,
+                                       plan.message, tp.steps * self.problem.dt, path.summary()))
+        return plan
+
+    # -----------------------------------------------------------------------------------------
+    def plan(self) -> Plan:
+        o = self.options
+        attempts = []
+        for name in o.game.initializations:
+            attempts.append(self._game(self.problem.steps, o.game_iterations, name, None))
+            if attempts[-1].success or self.remaining() <= 0:
+                break
+        first = max(attempts, key=lambda a: (a.success, _validation_rank(a)))
+        result, fallback = first, None
+        for salt in range(o.warm_starts):
+            if result.success or self.remaining() <= 0:
+                break
+            t0 = time.perf_counter()
+            settings = replace(o.sampling, time_limit=min(o.sampling.time_limit, self.remaining()))
+            path = sample_path(self.problem, self.checker, salt=salt, settings=settings,
+                               guides=tuple(a.q for a in attempts) if o.guide else ())
+            if path is None:
+                self.stages.append(StageRecord("rrt", 0, time.perf_counter() - t0, False,
+                                               f"no sampling path within {settings.time_limit:.1f} s",
+                                               self.problem.horizon))
+                continue
+            try:
+                warm = retime_smooth(self.problem, path.waypoints)
+            except ValueError:
+                warm = None
+            if warm is not None and o.warm_iterations > 0 and self.remaining() > 0:
+                refined = self._game(warm.steps, o.warm_iterations,
+                                     warm.qdd.reshape(warm.steps, -1), "ilq:rrt-warm", path)
+                if refined.success:
+                    result = refined
+                    break
+            if fallback is None:
+                fallback = self._sampled_plan(path)
+        if not result.success and fallback is not None and fallback.success:
+            result = fallback
+        return self._finish(result)
+
+    def _finish(self, result: Plan) -> Plan:
+        result.planning_time_s = time.perf_counter() - self.started
+        result.iterations = sum(s.iterations for s in self.stages)
+        result.success = bool(result.success and result.planning_time_s <= self.options.time_limit)
+        validation = dict(result.validation or {})
+        validation["strategy"] = {"route": result.route,
+                                  "stages": [s.to_dict() for s in self.stages]}
+        result.validation = validation
+        if len(self.stages) > 1:
+            trail = " -> ".join(f"{s.route} {'valid' if s.valid else 'failed'}" for s in self.stages)
+            result.message = f"{result.message} [stages: {trail}]"
+        return result
+
+
+def _validation_rank(plan: Plan) -> tuple:
+    """Which failed plan is closest to valid (the solver's own order between attempts)."""
+    v = plan.validation or {}
+    return (bool(v.get("collision_free")), float(v.get("min_distance", -np.inf)))
+
+
+def plan(problem: Problem, options: StrategyOptions | None = None,
+         on_iteration: Callable[[IterationRecord], None] | None = None) -> Plan:
+    """Plan coordinated motion for every arm of ``problem`` with the strategy (module doc)."""
+    return StrategyPlanner(problem, options, on_iteration).plan()
