@@ -69,6 +69,28 @@ def _endpoints(config: zenoh.Config, key: str) -> list[str]:
     return list(value or [])
 
 
+def config_endpoints(config: zenoh.Config, key: str = "listen/endpoints") -> list[str]:
+    """The endpoints a config lists under ``key`` (``listen/endpoints`` or ``connect/endpoints``)."""
+    return _endpoints(config, key)
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint``'s host is a loopback address (127.0.0.0/8, ::1) or ``localhost``;
+    False for any other host, including the wildcards 0.0.0.0 and [::]."""
+    import ipaddress
+
+    m = _ENDPOINT.match(str(endpoint))
+    if not m:
+        return False
+    host = m.group(2).strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve anywhere
+        return False
+
+
 def load_config(path: str | Path | None = None, *, listen: Sequence[str] | None = None,
                 connect: Sequence[str] | None = None, port: int | None = None) -> zenoh.Config:
     """A zenoh.Config from a json5 file (default: the adapter's), with optional overrides.

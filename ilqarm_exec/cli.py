@@ -8,6 +8,8 @@
     ilqarm logs list | show RUN | recover RUN     recorded runs (logs/<UTC time>-<name>/)
     ilqarm replay RUN [--execute]                 Rerun view of a run's MCAP, or re-execute its plan
     ilqarm bench --planners strategy,ilq,rrtconnect,rrtstar,chomp,br-chomp [--rrtstar-time 5] ...
+    ilqarm serve [--cell CELL]                    the cell's remote-control service (docs/remote.md)
+    ilqarm remote plan|execute|run|cancel|stop|status|watch ...   its client
 
 Exit codes: 0 success (every problem solved), 1 internal error, 2 bad input (a problem file or
 an argument; nothing is written for that problem), 3 not solved (the best plan found is still
@@ -561,9 +563,10 @@ def cmd_bench(args) -> int:
 
 from .cli_logs import add_logs, add_replay  # noqa: E402 - imports lazily
 from .cli_motion import add_bench_exec, add_execute, add_run, add_sim  # noqa: E402 - imports lazily
+from .cli_remote import add_remote, add_serve  # noqa: E402 - imports lazily
 
 SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run,
-                               add_bench_exec, add_logs, add_replay]
+                               add_bench_exec, add_logs, add_replay, add_serve, add_remote]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,906 @@
+"""``ilqarm serve``: the cell's planning and execution service, driven over Zenoh.
+
+One long-lived process owns the cell: a Zenoh session for the adapters (the executor's
+``CellLink``, loopback by default, the same as ``ilqarm execute``) and a separate **service
+session** that remote clients reach. Nothing on the service session can reach the adapters
+directly: clients only talk to the queryables below, and only the service moves an arm.
+
+Queryables (``<cell>`` = the cell's name), every request a JSON object (plan / run also take
+the problem file itself, TOML or JSON), every reply a JSON object ``{"ok": true, "result": ...}``
+or ``{"ok": false, "error": {"code", "message", "field"?}}`` (docs/remote.md):
+
+| key | what |
+| --- | --- |
+| ``ilqarm/<cell>/srv/plan`` | plan a problem (the problem-file schema); replies with the plan and its ``plan_id`` |
+| ``ilqarm/<cell>/srv/execute`` | execute a plan (``plan_id`` of an earlier plan, or the plan JSON) |
+| ``ilqarm/<cell>/srv/run`` | plan and execute |
+| ``ilqarm/<cell>/srv/cancel`` | cancel the running job (a motion: the executor's synchronized stop) |
+| ``ilqarm/<cell>/srv/stop`` | cancel, then latch every adapter in STOPPED |
+| ``ilqarm/<cell>/srv/status`` | idle / planning / executing / faulted, joint states, last run folder |
+
+State and progress are published on ``ilqarm/<cell>/status``. One job at a time: a plan,
+execute or run request while a job runs gets the error ``busy`` at once, never a queue.
+Requests are refused before they are parsed when larger than ``MAX_REQUEST_BYTES``; then
+they are validated like files (schema, limits, collisions of the start and goal, the plan's
+continuous motion against the cell, the Ruckig check and the start state) and a bad request
+gets an error reply and no motion. Every request and reply is recorded: in the service's
+journal (``<log root>/<UTC time>-serve-<cell>/run.mcap``) and in the MCAP of the job's run
+folder while a job runs (``/ilqarm/service/request``, ``/ilqarm/service/reply``).
+
+Security (``require_authenticated_listen``): the service session listens on 127.0.0.1 only
+unless its config authenticates every peer (Zenoh user/password, or TLS with client
+certificates); an access-control list in the same config decides which identities may query
+the motion services and which may only read the status.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import secrets
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import zenoh
+
+from hw_adapters import zenoh_session
+from hw_adapters.protocol import AdapterStatus, ControlCode
+from planner.plan import Plan
+from planner.problem import MAX_STEPS, Problem, ProblemError, parse_problem
+
+from .executor import CellLink, ExecutionResult, Executor, ExecutorConfig
+
+SERVICE_CONFIG = zenoh_session.CONFIG_DIR / "service.json5"
+CLIENT_CONFIG = zenoh_session.CONFIG_DIR / "client.json5"
+DEFAULT_SERVICE_PORT = 7450
+PROTOCOL_VERSION = 1
+
+SERVICES = ("plan", "execute", "run", "cancel", "stop", "status")
+JOB_SERVICES = ("plan", "execute", "run")
+MAX_REQUEST_BYTES = {"plan": 1 << 20, "run": 1 << 20, "execute": 8 << 20,
+                     "cancel": 4096, "stop": 4096, "status": 4096}
+MAX_HANDLERS = 16  # requests being handled at once; more get "overloaded" at once
+MAX_ID_CHARS = 64
+CANCEL_WAIT_S = 10.0  # a cancel / stop waits this long for the job to end
+STATUS_PERIOD_S = (0.5, 0.1)  # status publication period when idle / while a job runs
+MONITOR_PERIOD_S = 0.05
+KEPT_PLANS = 32
+
+# Config keys holding file names; a relative name is relative to the config file's folder.
+_PATH_KEYS = ("transport/auth/usrpwd/dictionary_file", "transport/link/tls/root_ca_certificate",
+              "transport/link/tls/listen_private_key", "transport/link/tls/listen_certificate",
+              "transport/link/tls/connect_private_key", "transport/link/tls/connect_certificate")
+EXAMPLE_PASSWORD_PREFIX = "change-me"
+
+
+def service_key(cell: str, service: str) -> str:
+    return f"ilqarm/{cell}/srv/{service}"
+
+
+def status_key(cell: str) -> str:
+    return f"ilqarm/{cell}/status"
+
+
+# ---------------------------------------------------------------------------------------------
+# Zenoh configs and the start-up security check
+
+class SecurityError(RuntimeError):
+    """The service would listen beyond loopback without authenticating its peers."""
+
+
+def _config_value(config: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(config.get_json(key))
+    except Exception:  # noqa: BLE001 - a key this zenoh does not know: unset
+        return None
+
+
+def load_zenoh_config(path: str | Path, **overrides) -> zenoh.Config:
+    """``zenoh_session.load_config(path, **overrides)`` with the credential, certificate and
+    key file names made absolute (relative names are relative to the config file's folder)."""
+    config = zenoh_session.load_config(path, **overrides)
+    base = Path(path).resolve().parent
+    for key in _PATH_KEYS:
+        value = _config_value(config, key)
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            config.insert_json5(key, json.dumps(str(base / value)))
+    return config
+
+
+@dataclass(frozen=True)
+class ListenSecurity:
+    """How a session's listening endpoints are protected."""
+
+    endpoints: tuple[str, ...]
+    exposed: tuple[str, ...]  # endpoints that are not loopback
+    usrpwd: bool  # a credentials dictionary authenticates every peer
+    mtls: bool  # TLS with client certificates on every exposed endpoint
+    acl: bool  # access control enabled
+
+    @property
+    def authenticated(self) -> bool:
+        return self.usrpwd or self.mtls
+
+    def describe(self) -> str:
+        auth = [n for n, on in (("user/password", self.usrpwd), ("TLS client certificates", self.mtls)) if on]
+        return (f"listening on {', '.join(self.endpoints) or 'nothing'}; authentication: "
+                f"{', '.join(auth) or 'none'}; access control: {'on' if self.acl else 'off'}")
+
+
+def _dictionary_users(path: str) -> dict[str, str]:
+    users = {}
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#") and ":" in line:
+            user, password = line.split(":", 1)
+            users[user] = password
+    return users
+
+
+def listen_security(config: zenoh.Config) -> ListenSecurity:
+    """What protects ``config``'s listening endpoints (raises SecurityError for a credentials
+    dictionary that cannot be read, is empty, or still holds an example password)."""
+    endpoints = tuple(zenoh_session.config_endpoints(config, "listen/endpoints"))
+    exposed = tuple(e for e in endpoints if not zenoh_session.is_loopback_endpoint(e))
+    dictionary = _config_value(config, "transport/auth/usrpwd/dictionary_file")
+    usrpwd = False
+    if dictionary:
+        try:
+            users = _dictionary_users(dictionary)
+        except OSError as exc:
+            raise SecurityError(f"credentials file {dictionary}: {exc.strerror or exc}") from exc
+        if not users:
+            raise SecurityError(f"credentials file {dictionary}: no user:password line")
+        examples = [u for u, pw in users.items() if pw.lower().startswith(EXAMPLE_PASSWORD_PREFIX)]
+        if examples:
+            raise SecurityError(f"credentials file {dictionary}: example password for "
+                                f"{', '.join(sorted(examples))}; set real passwords first")
+        usrpwd = True
+    tls = _config_value(config, "transport/link/tls") or {}
+    mtls = bool(tls.get("enable_mtls") and tls.get("root_ca_certificate") and exposed
+                and all(e.split("/", 1)[0] in ("tls", "quic") for e in exposed))
+    acl = bool((_config_value(config, "access_control") or {}).get("enabled"))
+    return ListenSecurity(endpoints, exposed, usrpwd, mtls, acl)
+
+
+def require_authenticated_listen(config: zenoh.Config, what: str) -> ListenSecurity:
+    """Refuse (SecurityError) a session that listens beyond loopback without authentication."""
+    security = listen_security(config)
+    if security.exposed and not security.authenticated:
+        raise SecurityError(
+            f"{what}: refusing to listen on {', '.join(security.exposed)} without authentication: "
+            f"configure transport.auth.usrpwd (a credentials dictionary) or TLS with client "
+            f"certificates (transport.link.tls.enable_mtls), see docs/remote.md; or listen on "
+            f"127.0.0.1 only")
+    return security
+
+
+# ---------------------------------------------------------------------------------------------
+# requests
+
+class RequestError(Exception):
+    """A request that gets an error reply (and causes no motion)."""
+
+    def __init__(self, code: str, message: str, field_name: str | None = None):
+        super().__init__(f"{code}: {message}")
+        self.code, self.message, self.field = code, message, field_name
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {"code": self.code, "message": self.message}
+        if self.field:
+            out["field"] = self.field
+        return out
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(f"{name} is not allowed")
+
+
+def _text(payload: bytes) -> str:
+    try:
+        return payload.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RequestError("bad_request", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        data = json.loads(text, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as exc:
+        raise RequestError("bad_request", f"not JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise RequestError("bad_request", f"must be a JSON object, got {type(data).__name__}")
+    return data
+
+
+def _check_fields(data: dict[str, Any], allowed: tuple[str, ...]) -> None:
+    for key in data:
+        if key not in allowed:
+            raise RequestError("bad_request", f"unknown field (allowed: {', '.join(allowed)})", str(key)[:64])
+
+
+def _client_id(data: dict[str, Any]) -> str:
+    cid = data.get("id", "")
+    if not isinstance(cid, str) or len(cid) > MAX_ID_CHARS or not cid.isprintable():
+        raise RequestError("bad_request", f"must be a printable string of at most {MAX_ID_CHARS} characters", "id")
+    return cid
+
+
+def _flag(data: dict[str, Any], key: str, default: bool) -> bool:
+    value = data.get(key, default)
+    if not isinstance(value, bool):
+        raise RequestError("bad_request", "must be true or false", key)
+    return value
+
+
+def parse_simple_request(payload: bytes) -> tuple[str, str]:
+    """status / cancel / stop: empty, or ``{"id"?: str, "reason"?: str}``; -> (id, reason)."""
+    if not payload.strip():
+        return "", ""
+    data = _json_object(_text(payload))
+    _check_fields(data, ("id", "reason"))
+    reason = data.get("reason", "")
+    if not isinstance(reason, str) or len(reason) > 200 or not reason.isprintable():
+        raise RequestError("bad_request", "must be a printable string of at most 200 characters", "reason")
+    return _client_id(data), reason
+
+
+@dataclass(frozen=True)
+class ProblemRequest:
+    """A plan or run request: the problem and the planner limits asked for."""
+
+    problem: Problem
+    client_id: str = ""
+    time_limit: float | None = None
+    max_iterations: int | None = None
+    wait: bool = True
+
+
+def parse_problem_request(payload: bytes, robot, *, allow_wait: bool) -> ProblemRequest:
+    """The problem file itself (TOML, or a JSON object with the file's keys), or a JSON envelope
+    ``{"problem": <table or TOML text>, "time_limit"?, "max_iterations"?, "wait"? (run), "id"?}``.
+    Parsed and validated like a file: schema, limits, start/goal collisions (ProblemError ->
+    ``bad_problem`` naming the field)."""
+    from planner.collision import check_problem_states
+
+    text = _text(payload)
+    options: dict[str, Any] = {}
+    if text.lstrip().startswith("{"):
+        data = _json_object(text)
+        if "problem" in data:
+            allowed = ("problem", "time_limit", "max_iterations", "id") + (("wait",) if allow_wait else ())
+            _check_fields(data, allowed)
+            options = data
+            raw = data["problem"]
+            if isinstance(raw, str):
+                raw = _toml_table(raw)
+            elif not isinstance(raw, dict):
+                raise RequestError("bad_problem", "must be a problem table or its TOML text", "problem")
+        else:
+            raw = data
+    else:
+        raw = _toml_table(text)
+    time_limit = options.get("time_limit")
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, (int, float))
+                                   or not math.isfinite(time_limit) or time_limit <= 0):
+        raise RequestError("bad_request", "must be a positive number of seconds", "time_limit")
+    max_iterations = options.get("max_iterations")
+    if max_iterations is not None and (isinstance(max_iterations, bool) or not isinstance(max_iterations, int)
+                                       or max_iterations <= 0):
+        raise RequestError("bad_request", "must be a positive integer", "max_iterations")
+    try:
+        problem = parse_problem(raw, default_name="remote", robot=robot)
+        check_problem_states(problem)
+    except ProblemError as exc:
+        raise RequestError("bad_problem", str(exc), exc.field) from None
+    except RecursionError:
+        raise RequestError("bad_problem", "nested too deeply") from None
+    return ProblemRequest(problem, _client_id(options), float(time_limit) if time_limit else None,
+                          max_iterations, _flag(options, "wait", True))
+
+
+def _toml_table(text: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except (ValueError, RecursionError) as exc:  # tomllib.TOMLDecodeError is a ValueError
+        raise RequestError("bad_problem", f"TOML syntax error: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ExecuteRequest:
+    plan: Plan
+    plan_id: str = ""
+    client_id: str = ""
+    wait: bool = True
+
+
+def parse_execute_request(payload: bytes, plans: dict[str, Plan]) -> ExecuteRequest:
+    """``{"plan_id": ...}`` (a plan this service made) or ``{"plan": <plan JSON>}``, with
+    ``"wait"?`` (default true: reply when the motion has ended) and ``"id"?``."""
+    data = _json_object(_text(payload))
+    _check_fields(data, ("plan", "plan_id", "wait", "id"))
+    if ("plan" in data) == ("plan_id" in data):
+        raise RequestError("bad_request", "give exactly one of plan_id and plan", "plan")
+    plan_id = ""
+    if "plan_id" in data:
+        plan_id = data["plan_id"]
+        if not isinstance(plan_id, str) or plan_id not in plans:
+            raise RequestError("unknown_plan", f"no plan {str(plan_id)[:64]!r} on this service "
+                                               f"(it keeps the last {KEPT_PLANS})", "plan_id")
+        plan = plans[plan_id]
+    else:
+        if not isinstance(data["plan"], dict):
+            raise RequestError("bad_plan", "must be a plan object (as ilqarm plan writes it)", "plan")
+        try:
+            plan = Plan.from_dict(data["plan"])
+        except Exception as exc:  # noqa: BLE001 - any malformed plan is bad input
+            raise RequestError("bad_plan", f"{type(exc).__name__}: {exc}"[:500], "plan") from None
+    return ExecuteRequest(plan, plan_id, _client_id(data), _flag(data, "wait", True))
+
+
+def problem_in_cell(problem: Problem, cell) -> None:
+    """The problem's arms must be the cell's, in its order, on its bases (RequestError)."""
+    names = [a.name for a in cell.arms]
+    if [a.name for a in problem.arms] != names:
+        raise RequestError("bad_problem", f"the arms must be the cell's {names}, in this order", "arms")
+    for i, (arm, cell_arm) in enumerate(zip(problem.arms, cell.arms)):
+        if not np.allclose(arm.base, cell_arm.base, atol=1e-6):
+            raise RequestError("bad_problem", f"base {arm.base.tolist()} is not the cell's "
+                                              f"{list(cell_arm.base)}", f"arms[{i}].base")
+
+
+def validate_plan_in_cell(plan: Plan, cell) -> dict[str, Any]:
+    """A plan's continuous motion judged in the cell (its arms, bases and obstacles) by the
+    planner's validator: collisions, position/velocity/acceleration limits, goal, rest.
+    Returns the validation report; RequestError ``rejected`` when it fails."""
+    from planner.validate import CellValidator
+
+    names = [a.name for a in cell.arms]
+    if list(plan.arm_names) != names:
+        raise RequestError("rejected", f"plan arms {list(plan.arm_names)} are not the cell's {names}", "plan")
+    if plan.steps > MAX_STEPS:
+        raise RequestError("rejected", f"at most {MAX_STEPS} steps (got {plan.steps})", "plan")
+    goal = plan.goal if plan.goal is not None else plan.q[-1]
+    try:
+        problem = cell.problem(plan.q[0], goal, name=plan.problem or cell.name, dt=plan.dt,
+                               horizon=plan.duration)
+    except ProblemError as exc:
+        raise RequestError("rejected", f"plan start or goal: {exc}", "plan") from None
+    report = CellValidator(problem).validate(plan.q, plan.qd, plan.qdd)
+    if not report.valid:
+        raise RequestError("rejected", "plan fails validation in the cell: "
+                           + "; ".join(report.issues[:5]), "plan")
+    return report.to_dict()
+
+
+# ---------------------------------------------------------------------------------------------
+# the service
+
+@dataclass
+class ServiceSettings:
+    cell: Any  # planner.scenarios.Cell
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    log_root: Path | None = None
+    record: bool = True
+    rrd: bool = False  # build run.rrd for every job (CPU next to the next motion; ``ilqarm replay`` can)
+    max_time_limit: float = 120.0  # s, the most planning time a request may ask for
+    max_iterations: int = 1000
+
+    @property
+    def cell_name(self) -> str:
+        return self.cell.name
+
+
+@dataclass
+class Job:
+    """The one running plan / execute / run request."""
+
+    id: str
+    kind: str
+    request_id: str
+    query: Any
+    t_recv_ns: int
+    state: str = "planning"  # planning | executing
+    started_ns: int = field(default_factory=time.monotonic_ns)
+    run_dir: Path | None = None
+    recorder: Any = None
+    plan_id: str = ""
+    outcome: str = ""
+    cancel_reason: str = ""
+    first_command_ns: int = 0
+    cancelled: threading.Event = field(default_factory=threading.Event)
+    motion_started: threading.Event = field(default_factory=threading.Event)
+    done: threading.Event = field(default_factory=threading.Event)
+    reply_lock: threading.Lock = field(default_factory=threading.Lock)
+    replied: bool = False
+    # cancel / stop requests waiting for this job to end: (request id, service, received ns);
+    # their replies are recorded in the job's run before its recorder closes
+    cancel_requests: list[tuple[str, str, int]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "kind": self.kind, "request_id": self.request_id, "state": self.state,
+                "running_s": round((time.monotonic_ns() - self.started_ns) * 1e-9, 3),
+                "run_dir": str(self.run_dir) if self.run_dir else None, "plan_id": self.plan_id,
+                "cancelled": self.cancelled.is_set()}
+
+
+class _Cancelled(Exception):
+    pass
+
+
+class _JobObserver:
+    """The executor's observer during a job: the run's recorder, progress events, cancel race."""
+
+    def __init__(self, service: "Service", job: Job):
+        self.service, self.job, self.recorder = service, job, job.recorder
+
+    def on_event(self, event) -> None:
+        if self.recorder is not None:
+            self.recorder.on_event(event)
+        if event.kind == "start":
+            self.job.motion_started.set()
+            if self.job.cancelled.is_set():  # a cancel that came before execute() cleared its flag
+                self.service.executor.cancel(self.job.cancel_reason)
+        self.service._events.append({"kind": event.kind, "detail": event.detail, "arm": event.arm,
+                                     "job": self.job.id})
+
+    def on_command(self, t_ns, phase, q, qd, qdd) -> None:
+        if not self.job.first_command_ns:
+            self.job.first_command_ns = t_ns
+        if self.recorder is not None:
+            self.recorder.on_command(t_ns, phase, q, qd, qdd)
+
+    def on_state(self, report, recv_ns) -> None:
+        if self.recorder is not None:
+            self.recorder.on_state(report, recv_ns)
+
+    def on_check(self, report) -> None:
+        if self.recorder is not None:
+            self.recorder.on_check(report)
+
+
+class Service:
+    """The service on two open sessions: ``service_session`` (clients) and ``cell_session``
+    (the adapters). ``start()`` declares the queryables; ``close()`` stops any motion."""
+
+    def __init__(self, settings: ServiceSettings, service_session: zenoh.Session,
+                 cell_session: zenoh.Session, robot=None):
+        from planner.robot import load_arm_model
+
+        self.settings = settings
+        self.cell = settings.cell
+        self.cell_name = settings.cell_name
+        self.robot = robot or load_arm_model()
+        self.arm_names = tuple(a.name for a in self.cell.arms)
+        self.session, self.cell_session = service_session, cell_session
+        self.link = CellLink(cell_session, self.cell_name, self.arm_names)
+        self.executor = Executor(self.link, self.robot.limits, settings.executor)
+        self._lock = threading.Lock()
+        self._job: Job | None = None
+        self._plans: collections.OrderedDict[str, Plan] = collections.OrderedDict()
+        self._events: collections.deque[dict[str, Any]] = collections.deque(maxlen=256)
+        self._handlers = threading.BoundedSemaphore(MAX_HANDLERS)
+        self._requests = 0
+        self._last_run: str | None = None
+        self._last_result: dict[str, Any] | None = None
+        self._arms: list[dict[str, Any]] = []
+        self._started = time.monotonic()
+        self._closing = threading.Event()
+        self._queryables: list = []
+        self._status_pub = None
+        self._monitor: threading.Thread | None = None
+        self.journal = None
+        if settings.record:
+            from .recording import RunRecorder, new_run_dir
+
+            self.journal = RunRecorder(new_run_dir(f"serve-{self.cell_name}", settings.log_root),
+                                       f"serve-{self.cell_name}", "serve", rrd=False, writer="process")
+
+    # ---- life cycle
+    def start(self) -> None:
+        self._status_pub = self.session.declare_publisher(status_key(self.cell_name))
+        for name in SERVICES:
+            self._queryables.append(self.session.declare_queryable(
+                service_key(self.cell_name, name), self._callback(name), complete=True))
+        self._monitor = threading.Thread(target=self._monitor_loop, name="ilqarm-service-monitor",
+                                         daemon=True)
+        self._monitor.start()
+
+    def close(self) -> None:
+        """Cancel the running job (a motion ends with the synchronized stop), then undeclare."""
+        self._closing.set()
+        self._cancel_job("service shutting down")
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:  # noqa: BLE001 - already closed with the session
+                pass
+        if self._monitor is not None:
+            self._monitor.join(2.0)
+        self.link.close()
+        if self.journal is not None:
+            self.journal.close(outcome="closed")
+
+    # ---- status
+    def _arm_snapshot(self) -> list[dict[str, Any]]:
+        states = self.link.states()
+        arms = []
+        for name in self.arm_names:
+            entry: dict[str, Any] = {"name": name, "alive": bool(self.link.alive.get(name, False))}
+            if name in states:
+                report, recv_ns = states[name]
+                entry.update(q=[float(v) for v in report.q], qd=[float(v) for v in report.qd],
+                             status=report.status.name, fault=report.fault.name,
+                             message=report.message, age_s=round((time.monotonic_ns() - recv_ns) * 1e-9, 4))
+            else:
+                entry.update(q=None, qd=None, status="UNKNOWN", fault="NONE", message="no state yet", age_s=None)
+            arms.append(entry)
+        return arms
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            job, arms = self._job, list(self._arms)
+            last_run, last_result = self._last_run, self._last_result
+        if not arms:  # before the monitor's first snapshot
+            arms = self._arm_snapshot()
+        problems = []
+        for a in arms:
+            if not a["alive"] or a["q"] is None:
+                problems.append(f"{a['name']}: no adapter")
+            elif a["status"] == AdapterStatus.FAULT.name:
+                problems.append(f"{a['name']}: fault {a['fault']}: {a['message']}")
+        state = job.state if job is not None else ("faulted" if problems else "idle")
+        return {"version": PROTOCOL_VERSION, "cell": self.cell_name, "state": state,
+                "fault": "; ".join(problems), "arms": arms,
+                "job": job.to_dict() if job is not None else None,
+                "last_run": last_run, "last_result": last_result,
+                "plans": list(self._plans), "requests": self._requests,
+                "uptime_s": round(time.monotonic() - self._started, 3)}
+
+    def _publish(self, event: dict[str, Any] | None = None) -> None:
+        message = self.status()
+        if event is not None:
+            message["event"] = event
+        try:
+            self._status_pub.put(json.dumps(message).encode())
+        except Exception:  # noqa: BLE001 - session closing
+            pass
+
+    def _monitor_loop(self) -> None:
+        """Drains the adapters' state reports, keeps the snapshot for status, publishes."""
+        last_publish = 0.0
+        while not self._closing.wait(MONITOR_PERIOD_S):
+            arms = self._arm_snapshot()
+            with self._lock:
+                self._arms = arms
+                busy = self._job is not None
+            while self._events:
+                self._publish(self._events.popleft())
+            now = time.monotonic()
+            if now - last_publish >= STATUS_PERIOD_S[busy]:
+                last_publish = now
+                self._publish()
+
+    def wait_ready(self, timeout: float) -> bool:
+        """True once every arm is alive and has reported (for start-up)."""
+        return self.link.wait_ready(timeout) is None
+
+    # ---- requests
+    def _callback(self, service: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            t_recv = time.monotonic_ns()
+            with self._lock:
+                self._requests += 1
+                request_id = f"r{self._requests:06d}"
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            self._record_request(request_id, service, str(query.key_expr), payload)
+            if not self._handlers.acquire(blocking=False):
+                self._reply(query, service, request_id, t_recv, _error(
+                    "overloaded", f"{MAX_HANDLERS} requests are being handled; try again"))
+                return
+            threading.Thread(target=self._handle, name=f"ilqarm-srv-{service}", daemon=True,
+                             args=(query, service, request_id, payload, t_recv)).start()
+        return on_query
+
+    def _record_request(self, request_id: str, service: str, key_expr: str, payload: bytes) -> None:
+        job = self._job
+        for rec in (self.journal, job.recorder if job is not None else None):
+            if rec is not None:
+                rec.record_service_request(request_id, service, key_expr, payload)
+
+    def _reply(self, query, service: str, request_id: str, t_recv: int, reply: dict[str, Any],
+               job: Job | None = None) -> None:
+        """Send ``reply`` (adding service and request id), record it, finalize the query."""
+        reply = {"ok": reply.get("ok", False), "service": service, "request_id": request_id, **reply}
+        latency = (time.monotonic_ns() - t_recv) * 1e-9
+        current = self._job
+        recorders = {id(r): r for r in (self.journal, current.recorder if current is not None else None,
+                                        job.recorder if job is not None else None) if r is not None}
+        for rec in recorders.values():
+            rec.record_service_reply(request_id, service, reply, latency)
+        try:
+            query.reply(query.key_expr, json.dumps(reply, default=_jsonable).encode())
+        except Exception:  # noqa: BLE001 - the querier is gone (timed out); recorded anyway
+            pass
+        finally:
+            query.drop()
+
+    def _handle(self, query, service: str, request_id: str, payload: bytes, t_recv: int) -> None:
+        try:
+            key = service_key(self.cell_name, service)
+            if str(query.key_expr) != key:
+                raise RequestError("bad_key", f"query {key} exactly (no wildcards)")
+            if str(query.parameters):
+                raise RequestError("bad_request", "selector parameters are not accepted")
+            if len(payload) > MAX_REQUEST_BYTES[service]:
+                raise RequestError("too_large", f"{len(payload)} bytes; {service} accepts at most "
+                                                f"{MAX_REQUEST_BYTES[service]}")
+            if service in JOB_SERVICES:
+                self._start_job(query, service, request_id, payload, t_recv)
+                return  # the job replies
+            client_id, reason = parse_simple_request(payload)
+            if service == "status":
+                result = self.status()
+            elif service == "cancel":
+                result = self._cancel_job(reason or f"cancel request {request_id}", (request_id, service, t_recv))
+            else:
+                result = self._stop(reason or f"stop request {request_id}", (request_id, service, t_recv))
+            self._reply(query, service, request_id, t_recv, _ok(result, client_id))
+        except RequestError as exc:
+            self._reply(query, service, request_id, t_recv, {"ok": False, "error": exc.to_dict()})
+        except Exception as exc:  # noqa: BLE001 - a bug must not kill the service
+            self._reply(query, service, request_id, t_recv, _error("internal", f"{type(exc).__name__}: {exc}"))
+        finally:
+            self._handlers.release()
+
+    # ---- jobs
+    def _start_job(self, query, kind: str, request_id: str, payload: bytes, t_recv: int) -> None:
+        with self._lock:
+            running = self._job
+            if running is None and not self._closing.is_set():
+                job = Job(f"j-{secrets.token_hex(4)}", kind, request_id, query, t_recv)
+                self._job = job
+        if running is not None or self._closing.is_set():
+            what = f"{running.kind} job {running.id} is {running.state}" if running else "the service is closing"
+            raise RequestError("busy", f"{what}; one job at a time: wait for it or cancel it")
+        self._events.append({"kind": "job", "detail": f"{kind} {job.id} accepted", "job": job.id})
+        try:
+            if kind == "execute":
+                self._job_execute(job, payload)
+            else:
+                self._job_plan(job, payload, execute=kind == "run")
+        except RequestError as exc:
+            job.outcome = exc.code
+            self._finish_job(job, {"ok": False, "error": exc.to_dict(), "job": job.id})
+        except _Cancelled:
+            job.outcome = "cancelled"
+            self._finish_job(job, {"ok": False, "error": {"code": "cancelled", "message": job.cancel_reason},
+                                   "job": job.id})
+        except Exception as exc:  # noqa: BLE001
+            job.outcome = "internal"
+            self._finish_job(job, _error("internal", f"{type(exc).__name__}: {exc}") | {"job": job.id})
+
+    def _open_recorder(self, job: Job, name: str, writer: str) -> None:
+        if not self.settings.record:
+            return
+        from .recording import RunRecorder, new_run_dir
+
+        job.run_dir = new_run_dir(name, self.settings.log_root)
+        job.recorder = RunRecorder(job.run_dir, name, f"remote-{job.kind}", rrd=self.settings.rrd,
+                                   writer=writer)
+        query = job.query
+        job.recorder.record_service_request(job.request_id, job.kind, str(query.key_expr),
+                                            query.payload.to_bytes() if query.payload is not None else b"")
+
+    def _job_plan(self, job: Job, payload: bytes, execute: bool) -> None:
+        from planner.solver import PlannerOptions, plan as run_planner
+
+        req = parse_problem_request(payload, self.robot, allow_wait=execute)
+        problem = req.problem
+        problem_in_cell(problem, self.cell)
+        if execute:
+            self._check_start([a.start for a in problem.arms])
+        overrides = {"time_limit": min(req.time_limit or self.settings.max_time_limit, self.settings.max_time_limit),
+                     "max_iterations": min(req.max_iterations or PlannerOptions.max_iterations,
+                                           self.settings.max_iterations)}
+        options = PlannerOptions.variant("full", **overrides)
+        self._open_recorder(job, problem.name, "process" if execute else "thread")
+        if job.recorder is not None:
+            job.recorder.record_problem(problem, options)
+
+        def on_iteration(rec) -> None:
+            if job.cancelled.is_set():
+                raise _Cancelled()
+            if job.recorder is not None:
+                job.recorder.on_iteration(rec)
+            self._events.append({"kind": "iteration", "detail": f"iteration {rec.iteration}", "job": job.id})
+
+        result = run_planner(problem, options, on_iteration=on_iteration)
+        plan_id = f"p-{secrets.token_hex(6)}"
+        with self._lock:
+            self._plans[plan_id] = result
+            while len(self._plans) > KEPT_PLANS:
+                self._plans.popitem(last=False)
+        job.plan_id = plan_id
+        if job.recorder is not None:
+            job.recorder.record_plan(result)
+            result.save(job.run_dir / "plan.json")
+        planned = {"plan_id": plan_id, "success": bool(result.success), "iterations": result.iterations,
+                   "planning_time_s": result.planning_time_s, "duration_s": result.duration,
+                   "message": result.message, "run_dir": str(job.run_dir) if job.run_dir else None}
+        if not execute:
+            job.outcome = "solved" if result.success else "not solved"
+            self._finish_job(job, _ok(dict(planned, plan=result.to_dict()), req.client_id))
+            return
+        if not result.success:
+            raise RequestError("not_solved", f"not executing an unsolved plan: {result.message}")
+        self._motion(job, result, req.wait, req.client_id, extra={"planned": planned})
+
+    def _job_execute(self, job: Job, payload: bytes) -> None:
+        req = parse_execute_request(payload, self._plans)
+        job.plan_id = req.plan_id
+        validation = validate_plan_in_cell(req.plan, self.cell)
+        self._open_recorder(job, req.plan.problem or "remote-plan", "process")
+        if job.recorder is not None:
+            from .cli_motion import _record_cell
+
+            _record_cell(job.recorder, self.cell, req.plan)
+            job.recorder.record_plan(req.plan)
+            req.plan.save(job.run_dir / "plan.json")
+        self._motion(job, req.plan, req.wait, req.client_id, extra={"validation": validation})
+
+    def _check_start(self, starts) -> None:
+        states = self.link.states()
+        missing = [a for a in self.arm_names if a not in states or not self.link.alive.get(a, False)]
+        if missing:
+            raise RequestError("rejected", f"no adapter for {', '.join(missing)}")
+        q = np.array([states[a][0].q for a in self.arm_names])
+        err = np.max(np.abs(q - np.asarray(starts, dtype=float)), axis=1)
+        tol = self.settings.executor.start_tolerance
+        if np.any(err > tol):
+            raise RequestError("start_mismatch", "the problem does not start at the measured state: "
+                               + ", ".join(f"{a} {e:.4f} rad" for a, e in zip(self.arm_names, err))
+                               + f" (tolerance {tol})", "arms")
+
+    def _motion(self, job: Job, plan: Plan, wait: bool, client_id: str, extra: dict[str, Any]) -> None:
+        """Execute ``plan`` for ``job`` and reply (at the start with ``wait`` false, else at the end)."""
+        from .check import check_plan
+
+        if job.cancelled.is_set():
+            raise _Cancelled()
+        job.state = "executing"
+        self._events.append({"kind": "executing", "detail": plan.problem, "job": job.id})
+        if not wait:
+            threading.Thread(target=self._reply_at_start, args=(job, client_id), daemon=True).start()
+        observer = _JobObserver(self, job)
+        self.link.observer = self.executor.observer = observer
+        result: ExecutionResult | None = None
+        try:
+            if job.recorder is not None:
+                job.recorder.begin_execution(plan.arm_names)
+                report = check_plan(plan, self.robot.limits)
+                if report.ok:  # a failing plan check is reported by the executor itself
+                    job.recorder.on_check(report)
+            result = self.executor.execute(plan, goal=plan.goal)
+        finally:
+            self.link.observer = self.executor.observer = None
+            if job.recorder is not None and result is not None:
+                job.recorder.end_execution(result)
+        job.outcome = "cancelled" if result.outcome == "aborted" and job.cancelled.is_set() else result.outcome
+        if job.run_dir is not None:
+            (job.run_dir / "execution.json").write_text(json.dumps(result.to_dict(), indent=1, default=_jsonable))
+        body = dict(extra, outcome=job.outcome, reason=result.reason, plan_id=job.plan_id,
+                    run_dir=str(job.run_dir) if job.run_dir else None, execution=result.to_dict())
+        if result.outcome == "rejected":
+            self._finish_job(job, {"ok": False, "error": {"code": "rejected", "message": result.reason},
+                                   "result": body})
+        else:
+            self._finish_job(job, _ok(body, client_id))
+
+    def _reply_at_start(self, job: Job, client_id: str) -> None:
+        """``wait: false``: reply once streaming began (or the job ended first: its reply)."""
+        while not job.motion_started.wait(0.01):
+            if job.done.is_set():
+                return
+        self._job_reply(job, _ok({"accepted": True, "job": job.id, "state": "executing",
+                                  "plan_id": job.plan_id,
+                                  "run_dir": str(job.run_dir) if job.run_dir else None}, client_id))
+
+    def _job_reply(self, job: Job, reply: dict[str, Any]) -> bool:
+        with job.reply_lock:
+            if job.replied:
+                return False
+            job.replied = True
+        self._reply(job.query, job.kind, job.request_id, job.t_recv_ns, reply, job=job)
+        return True
+
+    def _finish_job(self, job: Job, reply: dict[str, Any]) -> None:
+        """Free the job slot (so the client may send the next job as soon as it has the reply),
+        reply if not yet done (recorded in the journal and the run), close the run's recorder."""
+        with self._lock:
+            self._job = None
+            self._last_result = {"job": job.id, "kind": job.kind, "outcome": job.outcome,
+                                 "run_dir": str(job.run_dir) if job.run_dir else None,
+                                 "error": (reply.get("error") or {}).get("code")}
+            if job.run_dir is not None:
+                self._last_run = str(job.run_dir)
+        job.done.set()
+        self._events.append({"kind": "finish", "detail": f"{job.kind} {job.id}: {job.outcome}", "job": job.id})
+        self._job_reply(job, reply)
+        if job.recorder is not None:
+            for request_id, service, t_recv in list(job.cancel_requests):
+                job.recorder.record_service_reply(
+                    request_id, service, {"ok": True, "service": service, "request_id": request_id,
+                                          "result": _cancel_result(job, True)},
+                    (time.monotonic_ns() - t_recv) * 1e-9)
+            job.recorder.close(outcome=job.outcome or None)
+
+    def _cancel_job(self, reason: str, request: tuple[str, str, int] | None = None) -> dict[str, Any]:
+        """Cancel the running job and wait (bounded) for it to end. ``request``: the cancel /
+        stop request (id, service, received ns), whose reply the job's run records."""
+        with self._lock:
+            job = self._job
+            if job is not None and request is not None:
+                job.cancel_requests.append(request)
+        if job is None:
+            return {"cancelled": False, "detail": "nothing running", "state": self.status()["state"]}
+        job.cancel_reason = reason
+        job.cancelled.set()
+        if job.state == "executing":
+            self.executor.cancel(reason)
+        return _cancel_result(job, job.done.wait(CANCEL_WAIT_S))
+
+    def _stop(self, reason: str, request: tuple[str, str, int] | None = None) -> dict[str, Any]:
+        """Cancel the job, then STOP every adapter (they stay STOPPED until the next motion)."""
+        cancelled = self._cancel_job(reason, request)
+        with self._lock:
+            if self._job is not None:
+                raise RequestError("busy", "a new job started while stopping; stop again")
+            self.link.control(ControlCode.STOP)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            states = self.link.states()
+            if all(a in states and states[a][0].status == AdapterStatus.STOPPED for a in self.arm_names):
+                break
+            time.sleep(0.02)
+        states = self.link.states()
+        return dict(cancelled, stopped=True,
+                    adapters={a: states[a][0].status.name if a in states else "UNKNOWN" for a in self.arm_names})
+
+
+def _cancel_result(job: Job, ended: bool) -> dict[str, Any]:
+    return {"cancelled": True, "job": job.id, "kind": job.kind, "ended": ended,
+            "outcome": job.outcome, "run_dir": str(job.run_dir) if job.run_dir else None}
+
+
+def _ok(result: dict[str, Any], client_id: str = "") -> dict[str, Any]:
+    out = {"ok": True, "result": result}
+    if client_id:
+        out["id"] = client_id
+    return out
+
+
+def _error(code: str, message: str) -> dict[str, Any]:
+    return {"ok": False, "error": {"code": code, "message": message}}
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serializable")
+
+
+__all__ = ["Service", "ServiceSettings", "RequestError", "SecurityError", "ListenSecurity",
+           "SERVICES", "MAX_REQUEST_BYTES", "service_key", "status_key", "load_zenoh_config",
+           "listen_security", "require_authenticated_listen", "parse_problem_request",
+           "parse_execute_request", "validate_plan_in_cell"]

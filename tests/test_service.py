@@ -1,0 +1,240 @@
+"""`ilqarm serve` end to end: the service in a subprocess (embedded PyBullet cell, real Zenoh on
+127.0.0.1), driven by RemoteClient. Plan, run, status, busy on a concurrent execute, cancel
+mid-motion (the arms stop; the run folder records the cancel and the requests), bad requests.
+Every wait is bounded. Ports 7600-7649.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hw_adapters import zenoh_session as zs
+from ilqarm_exec import service as S
+from ilqarm_exec.recording import read_run
+from ilqarm_exec.remote import RemoteClient, RemoteError, ServiceUnavailable, StatusLog
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
+CELL = "dual_ur5e"
+ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+SERVICE_PORT, CELL_PORT = 7601, 7602
+
+
+def start_service(tmp: Path, service_port: int, cell_port: int, extra=()) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "ilqarm_exec", "serve", "--problem", str(PROBLEM),
+           "--service-port", str(service_port), "--port", str(cell_port), "--log-dir", str(tmp),
+           *extra]
+    return subprocess.Popen(cmd, env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+
+def stop_service(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.stdout.read() if proc.stdout else ""
+
+
+def connect(port: int, timeout: float = 40.0, **kwargs) -> RemoteClient:
+    """A client once the service answers and its adapters are ready (state idle)."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            client = RemoteClient(CELL, zs.loopback_endpoint(port), connect_timeout=1.0, **kwargs)
+        except ServiceUnavailable as exc:
+            last = exc
+            time.sleep(0.2)
+            continue
+        try:
+            while time.monotonic() < deadline:
+                try:
+                    if client.status(timeout=2.0)["state"] == "idle":
+                        return client
+                except ServiceUnavailable as exc:
+                    last = exc
+                time.sleep(0.1)
+        except BaseException:
+            client.close()
+            raise
+        client.close()
+    raise AssertionError(f"service not ready within {timeout} s: {last}")
+
+
+def joints(status) -> np.ndarray:
+    return np.array([a["q"] for a in status["arms"]])
+
+
+def reversed_problem() -> dict:
+    text = PROBLEM.read_text()
+    import tomllib
+
+    raw = tomllib.loads(text)
+    for arm in raw["arms"]:
+        arm["start"], arm["goal"] = arm["goal"], arm["start"]
+    raw["name"] = "cross_back"
+    return raw
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("service-logs")
+    proc = start_service(tmp, SERVICE_PORT, CELL_PORT)
+    try:
+        client = connect(SERVICE_PORT)
+    except BaseException:
+        print(stop_service(proc))
+        raise
+    yield proc, client, tmp
+    client.close()
+    out = stop_service(proc)
+    assert proc.returncode == 0, out
+
+
+def test_status_reports_idle_and_the_joint_states(service):
+    _, client, _ = service
+    status = client.status()
+    assert status["state"] == "idle" and status["cell"] == CELL and status["job"] is None
+    start = np.array([[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2)
+    assert np.allclose(joints(status), start, atol=1e-3)
+    assert [a["status"] for a in status["arms"]] == ["IDLE", "IDLE"]
+
+
+def test_plan_run_busy_cancel(service):
+    proc, client, tmp = service
+    log = StatusLog()
+    sub = client.watch(log)
+    try:
+        # plan (JSON problem body): a plan id and the plan, nothing moved
+        before = joints(client.status())
+        planned = client.plan(PROBLEM)
+        assert planned["success"] and planned["plan_id"] in client.status()["plans"]
+        assert np.allclose(joints(client.status()), before, atol=1e-6)
+        assert (Path(planned["run_dir"]) / "plan.json").exists()
+
+        # execute it without waiting, then a concurrent execute: busy, never a second motion
+        started = client.execute(plan_id=planned["plan_id"], wait=False, timeout=30)
+        assert started["accepted"] and client.status()["state"] == "executing"
+        with pytest.raises(RemoteError) as busy:
+            client.execute(plan_id=planned["plan_id"], timeout=10)
+        assert busy.value.code == "busy"
+        status = client.wait_idle(30)
+        assert status["last_result"]["outcome"] == "succeeded"
+        assert np.allclose(joints(status), [[3.942, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
+
+        # run the way back (TOML text body), waiting for the end
+        import tomllib  # noqa: F401 - the body is the file format
+        back = reversed_problem()
+        result = client.run(back, timeout=120)
+        assert result["outcome"] == "succeeded" and result["planned"]["success"]
+        assert np.allclose(joints(client.status()), [[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
+
+        # cancel mid-motion: the arms stop, the run folder records the cancel and the requests
+        replies: dict = {}
+        runner = threading.Thread(target=lambda: replies.update(
+            run=client.call("run", json.dumps({"problem": PROBLEM.read_text()}), timeout=120)))
+        runner.start()
+        deadline = time.monotonic() + 60
+        while client.status()["state"] != "executing":
+            assert time.monotonic() < deadline, "the run never started executing"
+            time.sleep(0.05)
+        time.sleep(1.5)
+        moving = joints(client.status())
+        cancel = client.cancel("test cancel")
+        runner.join(30)
+        assert cancel["cancelled"] and cancel["ended"] and cancel["outcome"] == "cancelled"
+        assert replies["run"]["outcome"] == "cancelled"
+        status = client.status()
+        assert status["state"] == "idle"
+        q = joints(status)
+        assert np.max(np.abs(q - moving)) < 0.5  # stopped on the way, not at either end
+        assert np.max(np.abs(q[:, 0] - 2.342)) > 0.05 and np.max(np.abs(q[:, 0] - 3.942)) > 0.05
+        deadline = time.monotonic() + 2.0  # the status snapshot is up to 50 ms old
+        while np.max(np.abs([a["qd"] for a in status["arms"]])) >= 1e-3:
+            assert time.monotonic() < deadline, "the arms did not come to rest"
+            time.sleep(0.05)
+            status = client.status()
+        q = joints(status)
+        time.sleep(0.3)
+        assert np.allclose(joints(client.status()), q, atol=1e-6)  # and stay there
+        run_dir = Path(cancel["run_dir"])
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["outcome"] == "cancelled"
+        assert [e["kind"] for e in summary["events"]].count("cancel") == 1
+        data = read_run(run_dir / "run.mcap", [
+            "/ilqarm/execution/events", "/ilqarm/service/request", "/ilqarm/service/reply"])
+        assert any(m.kind == "cancel" and "test cancel" in m.detail for _, m in data.get("/ilqarm/execution/events"))
+        requests = {m.service for _, m in data.get("/ilqarm/service/request")}
+        replied = {m.service: m for _, m in data.get("/ilqarm/service/reply")}
+        assert {"run", "cancel"} <= requests and {"run", "cancel"} <= set(replied)
+        assert replied["cancel"].ok and json.loads(replied["run"].reply_json)["result"]["outcome"] == "cancelled"
+    finally:
+        sub.undeclare()
+    kinds = [e["kind"] for e in log.events()]
+    assert {"start", "cancel", "finish"} <= set(kinds)
+
+
+def test_bad_requests_get_errors_and_no_motion(service):
+    _, client, _ = service
+    before = joints(client.status())
+    cases = [
+        ("plan", b"\xff\xfe", "bad_request"),
+        ("plan", b"name = 'x'\n[[arms]]\nname = 3", "bad_problem"),
+        ("run", json.dumps({"problem": {"arms": []}, "bogus": 1}).encode(), "bad_request"),
+        ("execute", b"[]", "bad_request"),
+        ("execute", json.dumps({"plan_id": "nope"}).encode(), "unknown_plan"),
+        ("execute", json.dumps({"plan": {"arms": "x", "dt": 0.1}}).encode(), "bad_plan"),
+        ("status", b"{\"bogus\": true}", "bad_request"),
+        ("cancel", b"x" * (S.MAX_REQUEST_BYTES["cancel"] + 1), "too_large"),
+        ("execute", b" " * (S.MAX_REQUEST_BYTES["execute"] + 1), "too_large"),
+    ]
+    for service_name, payload, code in cases:
+        reply = client.request(service_name, payload, timeout=20)
+        assert not reply.ok and reply.data["error"]["code"] == code, (service_name, reply.data)
+    # a plan that does not start where the arms are: rejected by the executor's start check
+    planned = client.plan(reversed_problem())
+    with pytest.raises(RemoteError) as rejected:
+        client.execute(planned["plan"], timeout=30)
+    assert rejected.value.code == "rejected" and "start" in rejected.value.message
+    # a colliding plan (both arms straight through each other) is refused by the validator
+    plan = planned["plan"]
+    for arm in plan["arms"]:
+        q0, q1 = np.array(arm["q"][0]), np.array(arm["q"][-1])
+        arm["q"] = [list(q1 + (q0 - q1) * k / (len(arm["q"]) - 1)) for k in range(len(arm["q"]))]
+    with pytest.raises(RemoteError) as collides:
+        client.execute(plan, timeout=30)
+    assert collides.value.code == "rejected"
+    status = client.status()
+    assert status["state"] == "idle" and np.allclose(joints(status), before, atol=1e-6)
+
+
+def test_client_without_service_fails_clearly():
+    t0 = time.monotonic()
+    with pytest.raises(ServiceUnavailable, match="cannot connect"):
+        RemoteClient(CELL, zs.loopback_endpoint(7649), connect_timeout=1.0)
+    assert time.monotonic() - t0 < 5.0
+    out = subprocess.run([sys.executable, "-m", "ilqarm_exec", "remote", "--connect",
+                          zs.loopback_endpoint(7649), "status"], env=ENV, capture_output=True,
+                         text=True, timeout=30)
+    assert out.returncode == 6 and "cannot connect" in out.stderr
+
+
+def test_serve_refuses_a_network_address_without_authentication(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "ilqarm_exec", "serve", "--listen", "tcp/0.0.0.0:7648",
+                          "--log-dir", str(tmp_path)], env=ENV, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "without authentication" in out.stderr
+    assert not list(tmp_path.iterdir())  # nothing started, nothing recorded
