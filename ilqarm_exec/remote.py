@@ -90,6 +90,16 @@ class RemoteClient:
             raise ServiceUnavailable(
                 f"no connection to {', '.join(self.endpoints)} within {connect_timeout:g} s "
                 f"(service not running, wrong endpoint, or credentials / certificate refused)")
+        # The service's queryables are declared to a new session shortly after the transport
+        # opens: wait (bounded) until the status queryable is known, so the first request
+        # does not go out before it. An identity denied even the status just waits it out.
+        querier = self.session.declare_querier(service_key(cell, "status"))
+        try:
+            deadline = time.monotonic() + connect_timeout
+            while not querier.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.005)
+        finally:
+            querier.undeclare()
 
     # ---- raw requests
     def request(self, service: str, payload: bytes = b"", timeout: float = DEFAULT_TIMEOUT_S) -> Reply:
