@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
-from .geometry import capsule_capsule
+from .geometry import capsule_capsule, capsule_pairs
 from .kinematics import Frames, cross, forward_kinematics, point_rates, transform_points
 from .problem import Obstacle, Problem, ProblemError
 from .robot import DOF, ArmModel, base_transform
@@ -166,6 +166,33 @@ class CellCollision:
         self.arm_names = [a.name for a in problem.arms]
         self.env_names = (["floor"] + self.static_names
                           + [o.type for o in self.coal_obstacles])
+        self._build_pair_table()
+
+    def _build_pair_table(self) -> None:
+        """One table of every capsule pair for the compiled narrow phase, in group order:
+        self (arm, pair), inter (arm pair, pair), env static (arm, moving capsule, static)."""
+        n, C = self.n_arms, len(self.radius)
+        S, mv = len(self.static_r), self.moving
+        rows = []  # (capsule a, capsule b, arm a, arm b, skip); capsule index arm * C + c
+        for arm in range(n):
+            rows += [(arm * C + a, arm * C + b, arm, arm, False) for a, b in self.self_pairs]
+        for ia, ib in self.arm_pairs:
+            rows += [(ia * C + a, ib * C + b, ia, ib, False) for a, b in self.inter_caps]
+        for arm in range(n):
+            rows += [(arm * C + c, n * C + o, arm, 0, bool(self.own_static[arm, o]))
+                     for c in mv for o in range(S)]
+        table = np.array(rows, dtype=object).reshape(-1, 5)
+        self._cap_a = table[:, 0].astype(np.int64)
+        self._cap_b = table[:, 1].astype(np.int64)
+        self._arm_a = table[:, 2].astype(np.int64)
+        self._arm_b = table[:, 3].astype(np.int64)
+        self._skip = table[:, 4].astype(bool)
+        self._joint_a = self.joint[self._cap_a % C]
+        self._joint_b = np.where(self._cap_b < n * C, self.joint[self._cap_b % C], 0)  # static: 0
+        self._n_self = n * len(self.self_pairs)
+        self._n_inter = len(self.arm_pairs) * len(self.inter_caps)
+        self._tile_bound = np.tile(self.bound_radius, n)
+        self._tile_radius = np.tile(self.radius, n)
 
     # ----------------------------------------------------------------------------------------
     def frames(self, q: np.ndarray) -> Frames:
@@ -191,107 +218,76 @@ class CellCollision:
         w1 = transform_points(link_pose, self.p1)
         geo = _Geometry(w0, w1, (w0 + w1) / 2, frames.axes, cross(frames.axes, frames.origins),
                         link_pose, gradients, threshold, exact_below)
-        groups = (self._self(geo), self._inter(geo), self._env(geo))
+        groups = self._capsule_groups(geo)
         if gradients and active_below is None:
             for g in groups:
                 g.densify()
         return CellDistances(*groups)
 
-    def _pairs(self, geo: "_Geometry", a_sel: tuple, b_sel: tuple, ca: np.ndarray,
-               cb: np.ndarray) -> tuple[np.ndarray, tuple, np.ndarray, np.ndarray, np.ndarray]:
-        """Capsule pairs between index sets a_sel / b_sel into the (M, N, C) capsule arrays.
-
-        ca, cb: capsule indices (broadcast like the selections). Returns the distance (exact or
-        the bounding-sphere gap) and, for the active entries, their indices, witness points on
-        both axes and the normal from a to b.
-        """
-        gap = (np.linalg.norm(geo.mid[a_sel] - geo.mid[b_sel], axis=-1)
-               - self.bound_radius[ca] - self.bound_radius[cb])
-        exact = np.nonzero(gap < geo.exact_below)
-        d = gap
-        if len(exact[0]) == 0:
-            empty = np.zeros((0, 3))
-            return d, tuple(np.zeros(0, dtype=int) for _ in exact), empty, empty, empty
-        sa = tuple(np.broadcast_to(ix, gap.shape)[exact] for ix in a_sel)
-        sb = tuple(np.broadcast_to(ix, gap.shape)[exact] for ix in b_sel)
-        cae, cbe = np.broadcast_to(ca, gap.shape)[exact], np.broadcast_to(cb, gap.shape)[exact]
-        dist, pa, pb, nrm = capsule_capsule(geo.w0[sa], geo.w1[sa], self.radius[cae],
-                                            geo.w0[sb], geo.w1[sb], self.radius[cbe])
-        d = gap.copy()
-        d[exact] = dist
-        active = dist < geo.threshold
-        return d, tuple(ix[active] for ix in exact), pa[active], pb[active], nrm[active]
-
-    def _self(self, geo: "_Geometry") -> PairDistances:
-        a, b = self.self_pairs[:, 0], self.self_pairs[:, 1]
-        m, n = geo.w0.shape[:2]
-        t = np.arange(m)[:, None, None]
-        arm = np.arange(n)[None, :, None]
-        d, act, pa, pb, nrm = self._pairs(geo, (t, arm, a[None, None]), (t, arm, b[None, None]),
-                                          a[None, None], b[None, None])
+    def _capsule_groups(self, geo: "_Geometry") -> tuple[PairDistances, ...]:
+        """Every capsule pair (self, inter, env static) in one compiled pass, then the floor
+        and coal obstacles; gradients of the active entries by point_rates."""
+        m, n, C = geo.w0.shape[:3]
+        K = len(self._cap_a)
+        flat = lambda x: np.ascontiguousarray(x.reshape(m, n * C, 3))  # noqa: E731
+        d = np.empty((m, K))
+        act_m, act_k = np.empty(m * K, np.int64), np.empty(m * K, np.int64)
+        pa, pb, nrm = (np.empty((m * K, 3)) for _ in range(3))
+        count = capsule_pairs(
+            flat(geo.w0), flat(geo.w1), flat(geo.mid), self._tile_bound, self._tile_radius,
+            self.static_p0, self.static_p1, self.static_mid, self.static_bound, self.static_r,
+            self._cap_a, self._cap_b, self._skip, float(geo.exact_below), float(geo.threshold),
+            d, act_m, act_k, pa, pb, nrm)
+        ns, ni = self._n_self, self._n_inter
+        ks, ki = len(self.self_pairs), len(self.inter_caps)
+        cm, n_static = len(self.moving), len(self.static_r)
+        d_self = d[:, :ns].reshape(m, n, ks)
+        d_inter = d[:, ns:ns + ni].reshape(m, len(self.arm_pairs), ki)
+        d_static = d[:, ns + ni:].reshape(m, n, cm, n_static)
         if not geo.gradients:
-            return PairDistances(d)
-        t, arm, k = act
-        z, mo = geo.axes[t, arm], geo.moments[t, arm]
-        grad = (point_rates(z, mo, self.joint[b][k], pb, nrm) - point_rates(z, mo, self.joint[a][k], pa, nrm))
-        return PairDistances(d, act, grad)
+            return (PairDistances(d_self), PairDistances(d_inter),
+                    self._env(geo, d_static, None))
+        am, ak = act_m[:count], act_k[:count]
+        pa, pb, nrm = pa[:count], pb[:count], nrm[:count]
+        arm_a, arm_b = self._arm_a[ak], self._arm_b[ak]
+        rate_a = point_rates(geo.axes[am, arm_a], geo.moments[am, arm_a], self._joint_a[ak], pa, nrm)
+        rate_b = point_rates(geo.axes[am, arm_b], geo.moments[am, arm_b], self._joint_b[ak], pb, nrm)
+        is_self, is_static = ak < ns, ak >= ns + ni
+        is_inter = ~is_self & ~is_static
+        k = ak[is_self]
+        self_ = PairDistances(d_self, (am[is_self], k // ks, k % ks),
+                              rate_b[is_self] - rate_a[is_self])
+        k = ak[is_inter] - ns
+        inter = PairDistances(d_inter, (am[is_inter], k // ki, k % ki), -rate_a[is_inter],
+                              rate_b[is_inter])
+        k = ak[is_static] - ns - ni
+        static = ((am[is_static], k // (cm * n_static), (k // n_static) % cm, k % n_static),
+                  -rate_a[is_static])
+        return self_, inter, self._env(geo, d_static, static)
 
-    def _inter(self, geo: "_Geometry") -> PairDistances:
-        m = geo.w0.shape[0]
-        if len(self.arm_pairs) == 0:
-            empty = np.zeros((m, 0, len(self.inter_caps)))
-            none = tuple(np.zeros(0, dtype=int) for _ in range(3))
-            return PairDistances(empty, none, np.zeros((0, DOF)), np.zeros((0, DOF)))
-        ia, ib = self.arm_pairs[:, 0], self.arm_pairs[:, 1]
-        ca, cb = self.inter_caps[:, 0], self.inter_caps[:, 1]
-        t = np.arange(m)[:, None, None]
-        d, act, pa, pb, nrm = self._pairs(geo, (t, ia[None, :, None], ca[None, None]),
-                                          (t, ib[None, :, None], cb[None, None]),
-                                          ca[None, None], cb[None, None])
-        if not geo.gradients:
-            return PairDistances(d)
-        t, p, k = act
-        grad_a = -point_rates(geo.axes[t, ia[p]], geo.moments[t, ia[p]], self.joint[ca][k], pa, nrm)
-        grad_b = point_rates(geo.axes[t, ib[p]], geo.moments[t, ib[p]], self.joint[cb][k], pb, nrm)
-        return PairDistances(d, act, grad_a, grad_b)
-
-    def _env(self, geo: "_Geometry") -> PairDistances:
+    def _env(self, geo: "_Geometry", d_static: np.ndarray,
+             static: tuple[tuple, np.ndarray] | None) -> PairDistances:
+        """Moving capsules against the floor, the static capsules (distances ``d_static``
+        (M, N, Cm, S) and, with gradients, the active entries and their gradients ``static``,
+        both from ``_capsule_groups``) and the coal obstacles. Entry k of an arm is moving
+        capsule k // n_other against other thing k % n_other (``env_others``' order)."""
         mv = self.moving
         p0, p1, r = geo.w0[:, :, mv], geo.w1[:, :, mv], self.radius[mv]  # (M, N, Cm, 3)
         m, n_arms, cm = p0.shape[:3]
-        # Per part: distances (M, N, Cm, S_part) and the active entries (t, arm, cap, s) with
-        # their witness points on the arm and normals (arm -> other).
-        parts: list[tuple[np.ndarray, tuple, np.ndarray, np.ndarray]] = []
 
         # Floor: the lower end of the axis, normal pointing down. Always exact (cheap).
         low = np.where((p0[..., 2] <= p1[..., 2])[..., None], p0, p1)
-        d = (low[..., 2] - r)[..., None]
-        act = np.nonzero(d < geo.threshold)
-        parts.append((d, act, low[act[:3]], np.tile([0.0, 0.0, -1.0], (len(act[0]), 1))))
+        d_floor = (low[..., 2] - r)[..., None]
 
-        # Static capsules (other arms' bases) and spheres: closed form behind a broad phase.
-        s = len(self.static_r)
-        if s:
-            gap = (np.linalg.norm(geo.mid[:, :, mv, None] - self.static_mid, axis=-1)
-                   - self.bound_radius[mv][:, None] - self.static_bound)
-            gap = np.where(self.own_static[None, :, None, :], np.inf, gap)
-            exact = np.nonzero(gap < geo.exact_below)
-            d = gap.copy()
-            t, a, c, o = exact
-            dist, pa, _, nrm = capsule_capsule(p0[t, a, c], p1[t, a, c], r[c], self.static_p0[o],
-                                               self.static_p1[o], self.static_r[o])
-            d[exact] = dist
-            keep = dist < geo.threshold
-            parts.append((d, tuple(ix[keep] for ix in exact), pa[keep], nrm[keep]))
-
-        # Boxes and cylinders through coal, behind the same broad phase.
+        # Boxes and cylinders through coal, behind a bounding-sphere broad phase.
         k = len(self.coal_obstacles)
+        coal_act, coal_pts, coal_nrms = [], [], []
+        d_coal = np.zeros((m, n_arms, cm, 0))
         if k:
             gap = (np.linalg.norm(geo.mid[:, :, mv, None] - self._coal_centers, axis=-1)
                    - self.bound_radius[mv][:, None] - self._coal_bound)
-            d = gap.copy()
+            d_coal = gap.copy()
             close = np.argwhere(gap < min(geo.exact_below, self.cull_distance))
-            pts, nrms, act = [], [], []
             if len(close):
                 cap_pose = geo.link_pose[:, :, mv] @ self._capsule_frames[mv]  # (M, N, Cm, 4, 4)
                 req, res = self._request, self._result
@@ -303,33 +299,30 @@ class CellCollision:
                     res.clear()
                     dist = coal.distance(self._capsule_shapes[mv[c]], tf, self._coal_geoms[o],
                                          self._coal_tfs[o], req, res)
-                    d[t, a, c, o] = dist
+                    d_coal[t, a, c, o] = dist
                     if geo.gradients and dist < geo.threshold:
-                        act.append((t, a, c, o))
-                        pts.append(np.array(res.getNearestPoint1()))  # coal reuses it
-                        nrms.append(np.array(res.normal))
-            act_arr = np.array(act, dtype=int).reshape(-1, 4)
-            parts.append((d, tuple(act_arr.T), np.array(pts, float).reshape(-1, 3),
-                          np.array(nrms, float).reshape(-1, 3)))
+                        coal_act.append((t, a, c, o))
+                        coal_pts.append(np.array(res.getNearestPoint1()))  # coal reuses it
+                        coal_nrms.append(np.array(res.normal))
 
-        n_other = sum(part[0].shape[-1] for part in parts)
-        d_all = np.concatenate([part[0] for part in parts], axis=-1).reshape(m, n_arms, -1)
+        n_static = d_static.shape[-1]
+        n_other = 1 + n_static + k
+        d_all = np.concatenate([d_floor, d_static, d_coal], axis=-1).reshape(m, n_arms, -1)
         if not geo.gradients:
             return PairDistances(d_all)
-        ts, arms, ks, pts, nrms = [], [], [], [], []
-        offset = 0
-        for d, (t, a, c, o), pt, nr in parts:
-            ts.append(t)
-            arms.append(a)
-            ks.append(c * n_other + offset + o)
-            pts.append(pt)
-            nrms.append(nr)
-            offset += d.shape[-1]
-        t, a, kk = np.concatenate(ts), np.concatenate(arms), np.concatenate(ks)
-        cap = kk // n_other
-        grad = -point_rates(geo.axes[t, a], geo.moments[t, a], self.joint[mv][cap],
-                       np.concatenate(pts), np.concatenate(nrms))
-        return PairDistances(d_all, (t, a, kk), grad)
+        # Floor and coal entries: gradients here; static entries: from the compiled pass.
+        t, a, c, _ = np.nonzero(d_floor < geo.threshold)
+        floor_n = np.tile([0.0, 0.0, -1.0], (len(t), 1))
+        ct, ca, cc, co = np.array(coal_act, dtype=int).reshape(-1, 4).T
+        t2, a2, c2 = np.concatenate([t, ct]), np.concatenate([a, ca]), np.concatenate([c, cc])
+        pts = np.concatenate([low[t, a, c], np.array(coal_pts, float).reshape(-1, 3)])
+        nrms = np.concatenate([floor_n, np.array(coal_nrms, float).reshape(-1, 3)])
+        grad = -point_rates(geo.axes[t2, a2], geo.moments[t2, a2], self.joint[mv][c2], pts, nrms)
+        kk = c2 * n_other + np.concatenate([np.zeros(len(t), int), 1 + n_static + co])
+        (st, sa, sc, so), s_grad = static
+        return PairDistances(d_all, (np.concatenate([t2, st]), np.concatenate([a2, sa]),
+                                     np.concatenate([kk, sc * n_other + 1 + so])),
+                             np.concatenate([grad, s_grad]))
 
     def capsule_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World capsule axis ends w0, w1 (M, N, C, 3) and link poses (M, N, C, 4, 4)."""

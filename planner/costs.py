@@ -27,6 +27,7 @@ import numpy as np
 
 from .collision import CellCollision, CellDistances
 from .dynamics import split_state
+from .kernels import add_pair_penalties
 from .lq_game import LQGame
 from .problem import Problem
 from .robot import DOF
@@ -130,15 +131,8 @@ class GameCost:
         if derivatives:
             Q = np.zeros((T + 1, N, n, n))
             l = np.zeros((T + 1, N, n))
-            # Views on the arm blocks: [knot, player, arm, 12] and [knot, player, arm, 12, arm2, 12]
-            l_arm = l.reshape(T + 1, N, N, 2 * DOF)
-            Q_arm = Q.reshape(T + 1, N, N, 2 * DOF, N, 2 * DOF)
         knot_w = np.full(T + 1, dt)  # limit penalties at every knot, times dt
         scale = self.collision_scale
-
-        def lift(g: np.ndarray, sample: np.ndarray) -> np.ndarray:
-            """Gradient w.r.t. q at a sample -> w.r.t. the arm's [q, qd] at the sample's knot."""
-            return np.concatenate([g, g * sample_tau[sample][:, None]], axis=1)
 
         def own_block(weight: float, group, name: str) -> None:
             """Pairs that only involve arm i's joints: d (samples, N, K)."""
@@ -149,12 +143,9 @@ class GameCost:
             costs[name] = 0.5 * weight * scale * np.einsum("m,mnk->n", sample_w, a * a)
             if derivatives and len(group.active[0]):
                 j, arm, _ = group.active
-                t = sample_knot[j]
                 ww = weight * scale * sample_w[j]
-                g = lift(group.active_grad, j)
-                np.add.at(l_arm, (t, arm, arm), (-ww * a[group.active])[:, None] * g)
-                np.add.at(Q_arm, (t, arm, arm, slice(None), arm, slice(None)),
-                          ww[:, None, None] * g[:, :, None] * g[:, None, :])
+                add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], arm, group.active_grad,
+                                   arm, group.active_grad, -ww * a[group.active], ww, False)
 
         own_block(w.self_collision, dist.self_, "self")
         own_block(w.environment, dist.env, "environment")
@@ -169,23 +160,10 @@ class GameCost:
             np.add.at(inter_cost, pairs[:, 1], per_pair)
             if derivatives and len(dist.inter.active[0]):
                 j, pp, _ = dist.inter.active
-                t = sample_knot[j]
                 ww = w.inter_arm * scale * sample_w[j]
-                ga, gb = lift(dist.inter.active_grad, j), lift(dist.inter.active_grad_b, j)
-                coef = (-ww * a[dist.inter.active])[:, None]
-                ia, ib = pairs[pp, 0], pairs[pp, 1]
-                wg_a, wg_b = ww[:, None] * ga, ww[:, None] * gb
-                haa = wg_a[:, :, None] * ga[:, None, :]
-                hab = wg_a[:, :, None] * gb[:, None, :]
-                hbb = wg_b[:, :, None] * gb[:, None, :]
-                hba = np.swapaxes(hab, 1, 2)
-                for player in (ia, ib):
-                    np.add.at(l_arm, (t, player, ia), coef * ga)
-                    np.add.at(l_arm, (t, player, ib), coef * gb)
-                    np.add.at(Q_arm, (t, player, ia, slice(None), ia, slice(None)), haa)
-                    np.add.at(Q_arm, (t, player, ia, slice(None), ib, slice(None)), hab)
-                    np.add.at(Q_arm, (t, player, ib, slice(None), ia, slice(None)), hba)
-                    np.add.at(Q_arm, (t, player, ib, slice(None), ib, slice(None)), hbb)
+                add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], pairs[pp, 0],
+                                   dist.inter.active_grad, pairs[pp, 1], dist.inter.active_grad_b,
+                                   -ww * a[dist.inter.active], ww, True)
         costs["inter_arm"] = inter_cost
 
         # Velocity and position limits (diagonal).

@@ -1,13 +1,16 @@
 """Batched closest-point queries between segments (capsule axes), points and the floor.
 
 Capsule-capsule distance = segment-segment distance minus both radii (Ericson, Real-Time
-Collision Detection, 5.1.9), vectorized over any number of pairs: from Python, one coal call
-costs ~1.4 us while this costs ~0.2 us per pair. tests/test_geometry.py checks it against coal.
+Collision Detection, 5.1.9), compiled with numba: the scalar functions are called from the
+collision kernels and, through the batched numpy-facing wrappers, from everything else. From
+Python one coal call costs ~1.4 us; this costs ~0.03 us per pair. tests/test_geometry.py checks
+it against coal.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 _EPS = 1e-12
 
@@ -16,26 +19,82 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", a, b)
 
 
+@njit(cache=True, fastmath=True)
+def segment_closest(p1, q1, p2, q2, c1, c2) -> None:
+    """Closest points c1 on [p1, q1] and c2 on [p2, q2] (3-vectors, written into c1, c2)."""
+    a = e = b = c = f = 0.0
+    for i in range(3):
+        d1, d2, r = q1[i] - p1[i], q2[i] - p2[i], p1[i] - p2[i]
+        a += d1 * d1
+        e += d2 * d2
+        b += d1 * d2
+        c += d1 * r
+        f += d2 * r
+    a_safe, e_safe = max(a, _EPS), max(e, _EPS)
+    denom = a * e - b * b
+    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > _EPS * max(a * e, _EPS) else 0.0
+    t = (b * s + f) / e_safe
+    if t < 0.0:
+        s, t = min(max(-c / a_safe, 0.0), 1.0), 0.0
+    elif t > 1.0:
+        s, t = min(max((b - c) / a_safe, 0.0), 1.0), 1.0
+    if e <= _EPS:  # second segment degenerate (a point, e.g. a sphere's centre)
+        s, t = min(max(-c / a_safe, 0.0), 1.0), 0.0
+    for i in range(3):
+        c1[i] = p1[i] + (q1[i] - p1[i]) * s
+        c2[i] = p2[i] + (q2[i] - p2[i]) * t
+
+
+@njit(cache=True, fastmath=True)
+def capsule_distance(p1, q1, r1: float, p2, q2, r2: float, c1, c2, normal) -> float:
+    """Signed distance of two capsules; witness points on both axes into c1, c2 and the unit
+    normal from capsule 1 to capsule 2 into ``normal``."""
+    segment_closest(p1, q1, p2, q2, c1, c2)
+    dist2 = 0.0
+    for i in range(3):
+        normal[i] = c2[i] - c1[i]
+        dist2 += normal[i] * normal[i]
+    dist = np.sqrt(dist2)
+    if dist > 1e-9:
+        for i in range(3):
+            normal[i] /= dist
+    else:  # the axes intersect: separate along their common perpendicular
+        ux, uy, uz = q1[0] - p1[0], q1[1] - p1[1], q1[2] - p1[2]
+        vx, vy, vz = q2[0] - p2[0], q2[1] - p2[1], q2[2] - p2[2]
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm > 1e-9:
+            normal[0], normal[1], normal[2] = nx / norm, ny / norm, nz / norm
+        else:
+            normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
+    return dist - r1 - r2
+
+
+@njit(cache=True)
+def _capsule_capsule_batch(p1, q1, r1, p2, q2, r2, d, c1, c2, normal) -> None:
+    for k in range(d.shape[0]):
+        d[k] = capsule_distance(p1[k], q1[k], r1[k], p2[k], q2[k], r2[k], c1[k], c2[k], normal[k])
+
+
+@njit(cache=True)
+def _closest_batch(p1, q1, p2, q2, c1, c2) -> None:
+    for k in range(c1.shape[0]):
+        segment_closest(p1[k], q1[k], p2[k], q2[k], c1[k], c2[k])
+
+
+def _flat_points(shape: tuple, *arrays: np.ndarray) -> list[np.ndarray]:
+    return [np.ascontiguousarray(np.broadcast_to(a, shape + (3,)), dtype=float).reshape(-1, 3)
+            for a in arrays]
+
+
 def closest_points_segments(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray]:
     """Closest points c1 on [p1, q1] and c2 on [p2, q2]; all arrays (..., 3)."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e = _dot(d1, d1), _dot(d2, d2)
-    b, c, f = _dot(d1, d2), _dot(d1, r), _dot(d2, r)
-    a_safe, e_safe = np.maximum(a, _EPS), np.maximum(e, _EPS)
-    denom = a * e - b * b
-    s = np.where(denom > _EPS * np.maximum(a * e, _EPS),
-                 np.clip((b * f - c * e) / np.where(denom > 0, denom, 1.0), 0.0, 1.0), 0.0)
-    t = (b * s + f) / e_safe
-    below, above = t < 0.0, t > 1.0
-    s = np.where(below, np.clip(-c / a_safe, 0.0, 1.0), s)
-    s = np.where(above, np.clip((b - c) / a_safe, 0.0, 1.0), s)
-    t = np.clip(t, 0.0, 1.0)
-    # Second segment degenerate (a point, e.g. a sphere's centre): project onto the first.
-    point2 = e <= _EPS
-    s = np.where(point2, np.clip(-c / a_safe, 0.0, 1.0), s)
-    t = np.where(point2, 0.0, t)
-    return p1 + d1 * s[..., None], p2 + d2 * t[..., None]
+    shape = np.broadcast_shapes(p1.shape, q1.shape, p2.shape, q2.shape)[:-1]
+    flat = _flat_points(shape, p1, q1, p2, q2)
+    c1, c2 = np.empty_like(flat[0]), np.empty_like(flat[0])
+    _closest_batch(*flat, c1, c2)
+    return c1.reshape(shape + (3,)), c2.reshape(shape + (3,))
 
 
 def closest_point_segment(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -61,11 +120,57 @@ def separation(ca: np.ndarray, cb: np.ndarray, fallback: np.ndarray | None = Non
 def capsule_capsule(p1: np.ndarray, q1: np.ndarray, r1: np.ndarray, p2: np.ndarray,
                     q2: np.ndarray, r2: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Signed distance, witness points on both axes and the normal from capsule 1 to 2."""
-    c1, c2 = closest_points_segments(p1, q1, p2, q2)
-    # Where the axes intersect, separate along the common perpendicular.
-    perp = np.cross(q1 - p1, q2 - p2)
-    norm = np.linalg.norm(perp, axis=-1, keepdims=True)
-    perp = np.where(norm > 1e-9, perp / np.maximum(norm, 1e-12), np.array([0.0, 0.0, 1.0]))
-    dist, normal = separation(c1, c2, perp)
-    return dist - r1 - r2, c1, c2, normal
+    """Signed distance, witness points on both axes and the normal from capsule 1 to 2.
+
+    Points (..., 3) and radii (...) broadcast against each other."""
+    shape = np.broadcast_shapes(p1.shape[:-1], q1.shape[:-1], p2.shape[:-1], q2.shape[:-1],
+                                np.shape(r1), np.shape(r2))
+    a0, a1, b0, b1 = _flat_points(shape, p1, q1, p2, q2)
+    ra = np.ascontiguousarray(np.broadcast_to(r1, shape), dtype=float).ravel()
+    rb = np.ascontiguousarray(np.broadcast_to(r2, shape), dtype=float).ravel()
+    d = np.empty(len(ra))
+    c1, c2, normal = np.empty_like(a0), np.empty_like(a0), np.empty_like(a0)
+    _capsule_capsule_batch(a0, a1, ra, b0, b1, rb, d, c1, c2, normal)
+    return (d.reshape(shape), c1.reshape(shape + (3,)), c2.reshape(shape + (3,)),
+            normal.reshape(shape + (3,)))
+
+
+@njit(cache=True)
+def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, skip,
+                  exact_below: float, threshold: float, d, act_m, act_k, pa, pb, normal) -> int:
+    """Distances of a table of capsule pairs at M configurations, behind a broad phase.
+
+    w0, w1, mid (M, E, 3): axis ends and midpoints of the E moving capsules at every
+    configuration; bound, rad (E,): bounding-sphere and capsule radii; s0, s1, smid, sbound,
+    srad: the same for S static capsules (no configuration axis). Pair k is capsule ia[k]
+    against capsule ib[k] (ib >= E: static capsule ib - E); skip[k] marks pairs that do not
+    exist (distance +inf). Where the bounding spheres are at least ``exact_below`` apart, d
+    holds that gap (a lower bound). Entries closer than ``threshold`` are listed in act_m /
+    act_k with witness points pa, pb and the normal from a to b. Outputs are preallocated
+    (d: (M, K); the lists: M*K rows); returns the number of listed entries.
+    """
+    M, E, K = w0.shape[0], w0.shape[1], ia.shape[0]
+    n = 0
+    for m in range(M):
+        for k in range(K):
+            if skip[k]:
+                d[m, k] = np.inf
+                continue
+            a, b = ia[k], ib[k]
+            if b < E:
+                b0, b1, bm, bb, rb = w0[m, b], w1[m, b], mid[m, b], bound[b], rad[b]
+            else:
+                j = b - E
+                b0, b1, bm, bb, rb = s0[j], s1[j], smid[j], sbound[j], srad[j]
+            am = mid[m, a]
+            gap = np.sqrt((am[0] - bm[0]) ** 2 + (am[1] - bm[1]) ** 2 + (am[2] - bm[2]) ** 2) \
+                - bound[a] - bb
+            if gap >= exact_below:
+                d[m, k] = gap
+                continue
+            dist = capsule_distance(w0[m, a], w1[m, a], rad[a], b0, b1, rb, pa[n], pb[n], normal[n])
+            d[m, k] = dist
+            if dist < threshold:
+                act_m[n], act_k[n] = m, k
+                n += 1
+    return n

@@ -214,3 +214,41 @@ def double_integrator_rollout(dt: float, P: np.ndarray, alpha: np.ndarray, X: np
             u = Un[t, c]
             Xn[t + 1, qc] = Xn[t, qc] + dt * Xn[t, qc + DOF] + h * u
             Xn[t + 1, qc + DOF] = Xn[t, qc + DOF] + dt * u
+
+
+@njit(cache=True, fastmath=True)
+def add_pair_penalties(Q: np.ndarray, l: np.ndarray, knot: np.ndarray, tau: np.ndarray,
+                       arm_a: np.ndarray, grad_a: np.ndarray, arm_b: np.ndarray,
+                       grad_b: np.ndarray, coef: np.ndarray, weight: np.ndarray,
+                       inter: bool) -> None:
+    """Add the derivatives of active pair penalties 1/2 w max(0, d_s - d)^2 to the players'
+    quadratic costs Q (T+1, N, n, n), l (T+1, N, n).
+
+    Entry e sits tau[e] after knot[e]; its distance's gradient w.r.t. arm_a[e]'s joints is
+    grad_a[e] (6,) and, for ``inter`` entries, w.r.t. arm_b[e]'s is grad_b[e]. A joint
+    gradient g lifts to the knot's state as [g, tau g] (the sample is at q + tau qd).
+    coef[e] = -w (d_s - d) is the gradient's factor, weight[e] = w the Gauss-Newton Hessian's.
+    Own entries (self, environment) are paid by arm_a's player, inter-arm entries by both.
+    """
+    idx = np.empty(4 * DOF, np.int64)
+    val = np.empty(4 * DOF)
+    for e in range(knot.shape[0]):
+        t, ts = knot[e], tau[e]
+        sides = 2 if inter else 1
+        for side in range(sides):
+            arm = arm_a[e] if side == 0 else arm_b[e]
+            base = 2 * DOF * arm
+            for j in range(DOF):
+                g = grad_a[e, j] if side == 0 else grad_b[e, j]
+                o = 2 * DOF * side + j
+                idx[o], val[o] = base + j, g
+                idx[o + DOF], val[o + DOF] = base + DOF + j, ts * g
+        size = 2 * DOF * sides
+        c, w = coef[e], weight[e]
+        for p in range(sides):
+            player = arm_a[e] if p == 0 else arm_b[e]
+            for x in range(size):
+                l[t, player, idx[x]] += c * val[x]
+                wx = w * val[x]
+                for y in range(size):
+                    Q[t, player, idx[x], idx[y]] += wx * val[y]
