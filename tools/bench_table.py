@@ -1,6 +1,7 @@
 """Print the benchmark table (Markdown) from one or more per-instance JSONL files of `ilqarm bench`.
 
     python tools/bench_table.py bench-out/instances.jsonl [more.jsonl ...]
+    python tools/bench_table.py --planners a.jsonl b.jsonl   # also the planner and route tables
 
 Rows are (scenario, variant) groups, in the order they first appear; groups that are still
 incomplete (a benchmark that was stopped) are marked with their instance count N.
@@ -14,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from planner.bench import InstanceResult, format_markdown, summarize  # noqa: E402
+from planner.bench import InstanceResult, format_markdown, format_routes, summarize  # noqa: E402
 
 
 def load(path: str) -> list[InstanceResult]:
@@ -29,5 +30,12 @@ def load(path: str) -> list[InstanceResult]:
 
 
 if __name__ == "__main__":
-    results = [r for path in sys.argv[1:] for r in load(path)]
-    print(format_markdown(summarize(results)), end="")
+    args = sys.argv[1:]
+    planners = "--planners" in args
+    results = [r for path in args if path != "--planners" for r in load(path)]
+    rows = summarize(results)
+    print(format_markdown(rows), end="")
+    if planners:
+        from planner.baselines.report import format_baseline_table
+
+        print("\n" + format_baseline_table(rows) + "\n" + format_routes(rows), end="")
