@@ -22,9 +22,10 @@ from dataclasses import dataclass
 
 import coal
 import numpy as np
+from numba import njit
 
 from .geometry import capsule_capsule, capsule_pairs
-from .kinematics import Frames, cross, forward_kinematics, point_rates, transform_points
+from .kinematics import Frames, forward_kinematics, point_rates, transform_points
 from .problem import Obstacle, Problem, ProblemError
 from .robot import DOF, ArmModel, base_transform
 
@@ -213,11 +214,9 @@ class CellCollision:
             exact_below = np.inf if active_below is None else active_below
         threshold = np.inf if active_below is None else active_below
         frames = self.frames(q)
-        link_pose = frames.poses[:, :, self.joint]  # (M, N, C, 4, 4)
-        w0 = transform_points(link_pose, self.p0)  # (M, N, C, 3)
-        w1 = transform_points(link_pose, self.p1)
-        geo = _Geometry(w0, w1, (w0 + w1) / 2, frames.axes, cross(frames.axes, frames.origins),
-                        link_pose, gradients, threshold, exact_below)
+        w0, w1, mid, moments = _capsule_world(frames.poses, self.joint, self.p0, self.p1)
+        geo = _Geometry(w0, w1, mid, frames.axes, moments, frames.poses[:, :, self.joint],
+                        gradients, threshold, exact_below)
         groups = self._capsule_groups(geo)
         if gradients and active_below is None:
             for g in groups:
@@ -326,8 +325,9 @@ class CellCollision:
 
     def capsule_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World capsule axis ends w0, w1 (M, N, C, 3) and link poses (M, N, C, 4, 4)."""
-        link_pose = self.frames(q).poses[:, :, self.joint]
-        return transform_points(link_pose, self.p0), transform_points(link_pose, self.p1), link_pose
+        poses = self.frames(q).poses
+        w0, w1, _, _ = _capsule_world(poses, self.joint, self.p0, self.p1)
+        return w0, w1, poses[..., self.joint, :, :]
 
     def distances_at(self, axes: tuple[np.ndarray, np.ndarray, np.ndarray], group: str,
                      rows: np.ndarray, g: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -411,6 +411,38 @@ class CellCollision:
             if dist.inter.d[knot, p].size and dist.inter.d[knot, p].min() < 0:
                 arms.update((int(a), int(b)))
         return sorted(arms)
+
+
+def _capsule_world(poses: np.ndarray, joint: np.ndarray, p0: np.ndarray, p1: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World capsule axis ends w0, w1 and midpoints (..., C, 3), and the joints' Plucker
+    moments axis x origin (..., 6, 3), from link poses (..., 7, 4, 4)."""
+    lead = poses.shape[:-3]
+    flat = np.ascontiguousarray(poses.reshape(-1, DOF + 1, 4, 4))
+    C = len(joint)
+    w0, w1, mid = (np.empty((len(flat), C, 3)) for _ in range(3))
+    moments = np.empty((len(flat), DOF, 3))
+    _capsule_world_kernel(flat, joint, np.ascontiguousarray(p0), np.ascontiguousarray(p1),
+                          w0, w1, mid, moments)
+    return (w0.reshape(lead + (C, 3)), w1.reshape(lead + (C, 3)), mid.reshape(lead + (C, 3)),
+            moments.reshape(lead + (DOF, 3)))
+
+
+@njit(cache=True, fastmath=True)
+def _capsule_world_kernel(poses, joint, p0, p1, w0, w1, mid, moments) -> None:
+    for i in range(poses.shape[0]):
+        for c in range(joint.shape[0]):
+            T = poses[i, joint[c]]
+            for r in range(3):
+                a = T[r, 0] * p0[c, 0] + T[r, 1] * p0[c, 1] + T[r, 2] * p0[c, 2] + T[r, 3]
+                b = T[r, 0] * p1[c, 0] + T[r, 1] * p1[c, 1] + T[r, 2] * p1[c, 2] + T[r, 3]
+                w0[i, c, r], w1[i, c, r], mid[i, c, r] = a, b, 0.5 * (a + b)
+        for k in range(DOF):
+            T = poses[i, k + 1]  # joint k+1 turns about this frame's z axis through its origin
+            z0, z1, z2, o0, o1, o2 = T[0, 2], T[1, 2], T[2, 2], T[0, 3], T[1, 3], T[2, 3]
+            moments[i, k, 0] = z1 * o2 - z2 * o1
+            moments[i, k, 1] = z2 * o0 - z0 * o2
+            moments[i, k, 2] = z0 * o1 - z1 * o0
 
 
 def _coal_shape(obs: Obstacle) -> coal.CollisionGeometry:

@@ -27,7 +27,7 @@ import numpy as np
 
 from .collision import CellCollision, CellDistances
 from .dynamics import split_state
-from .kernels import add_pair_penalties
+from .kernels import add_joint_terms, add_pair_penalties
 from .lq_game import LQGame
 from .problem import Problem
 from .robot import DOF
@@ -131,7 +131,6 @@ class GameCost:
         if derivatives:
             Q = np.zeros((T + 1, N, n, n))
             l = np.zeros((T + 1, N, n))
-        knot_w = np.full(T + 1, dt)  # limit penalties at every knot, times dt
         scale = self.collision_scale
 
         def own_block(weight: float, group, name: str) -> None:
@@ -166,68 +165,21 @@ class GameCost:
                                    -ww * a[dist.inter.active], ww, True)
         costs["inter_arm"] = inter_cost
 
-        # Velocity and position limits (diagonal).
-        over_v = np.maximum(np.abs(qd) - self.v_lim, 0.0)
-        over_hi = np.maximum(q - self.q_hi, 0.0)
-        over_lo = np.maximum(self.q_lo - q, 0.0)
-        costs["limits"] = 0.5 * np.einsum(
-            "m,mnj->n", knot_w, w.velocity * over_v ** 2 + w.position * (over_hi ** 2 + over_lo ** 2))
-
-        # Goal.
-        err = q - self.goal
-        goal_w, rest_w = w.goal * self.terminal_scale, w.rest * self.terminal_scale
-        if w.running_goal:
-            costs["goal"] = 0.5 * goal_w * np.einsum("m,mnj->n", knot_w[:-1], err[:-1] ** 2)
-        else:
-            costs["goal"] = 0.5 * goal_w * np.sum(err[-1] ** 2, axis=-1)
-        costs["rest"] = 0.5 * rest_w * np.sum(qd[-1] ** 2, axis=-1)
-
-        # Control.
-        over_a = np.maximum(np.abs(u) - self.a_lim[:T], 0.0)
-        if w.pseudo_huber_delta:
-            delta = w.pseudo_huber_delta
-            root = np.sqrt(1.0 + (u / delta) ** 2)
-            costs["control"] = dt * np.sum(w.control * delta ** 2 * (root - 1.0), axis=(0, 2))
-        else:
-            costs["control"] = 0.5 * dt * w.control * np.sum(u * u, axis=(0, 2))
-        costs["control"] = costs["control"] + 0.5 * dt * w.acceleration * np.sum(over_a ** 2, axis=(0, 2))
-
+        # Limits, goal, rest and control: per arm, diagonal derivatives.
+        values = np.empty((4, N))
+        if derivatives:
+            R, r = np.empty((T, N, DOF, DOF)), np.empty((T, N, DOF))
+        else:  # placeholders of the right dimensions: nothing is written
+            Q, l, R, r = np.empty((0,) * 4), np.empty((0,) * 3), np.empty((0,) * 4), np.empty((0,) * 3)
+        add_joint_terms(q, qd, u, self.goal, dt, self.v_lim, self.q_lo, self.q_hi,
+                        self.a_lim[:T, 0], w.velocity, w.position, w.acceleration, w.control,
+                        float(w.pseudo_huber_delta or 0.0), w.goal * self.terminal_scale,
+                        w.rest * self.terminal_scale, w.running_goal, derivatives, values,
+                        Q, l, R, r)
+        for key, row in zip(("limits", "goal", "rest", "control"), values):
+            costs[key] = row
         total = sum(costs.values())
         if not derivatives:
             return CostEvaluation(total, dist, breakdown=costs)
-
-        for i in range(N):
-            sq = slice(2 * DOF * i, 2 * DOF * i + DOF)
-            sv = slice(2 * DOF * i + DOF, 2 * DOF * (i + 1))
-            kw = knot_w[:, None]
-            l[:, i, sv] += kw * w.velocity * over_v[:, i] * np.sign(qd[:, i])
-            l[:, i, sq] += kw * w.position * (over_hi[:, i] - over_lo[:, i])
-            dv = kw * w.velocity * (over_v[:, i] > 0)
-            dp = kw * w.position * ((over_hi[:, i] > 0) | (over_lo[:, i] > 0))
-            idx_v = np.arange(sv.start, sv.stop)
-            idx_q = np.arange(sq.start, sq.stop)
-            Q[:, i, idx_v, idx_v] += dv
-            Q[:, i, idx_q, idx_q] += dp
-            if w.running_goal:
-                l[:-1, i, sq] += kw[:-1] * goal_w * err[:-1, i]
-                Q[:-1, i, idx_q, idx_q] += knot_w[:-1, None] * goal_w
-            else:
-                l[-1, i, sq] += goal_w * err[-1, i]
-                Q[-1, i, idx_q, idx_q] += goal_w
-            l[-1, i, sv] += rest_w * qd[-1, i]
-            Q[-1, i, idx_v, idx_v] += rest_w
-
-        if w.pseudo_huber_delta:
-            delta = w.pseudo_huber_delta
-            root = np.sqrt(1.0 + (u / delta) ** 2)
-            r = dt * w.control * u / root
-            r_diag = dt * w.control / root ** 3
-        else:
-            r = dt * w.control * u
-            r_diag = np.full_like(u, dt * w.control)
-        r = r + dt * w.acceleration * over_a * np.sign(u)
-        r_diag = r_diag + dt * w.acceleration * (over_a > 0)
-        R = np.zeros((T, N, DOF, DOF))
-        R[..., np.arange(DOF), np.arange(DOF)] = r_diag
         game = LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
         return CostEvaluation(total, dist, game=game, breakdown=costs)

@@ -252,3 +252,79 @@ def add_pair_penalties(Q: np.ndarray, l: np.ndarray, knot: np.ndarray, tau: np.n
                 wx = w * val[x]
                 for y in range(size):
                     Q[t, player, idx[x], idx[y]] += wx * val[y]
+
+
+@njit(cache=True, fastmath=True)
+def add_joint_terms(q: np.ndarray, qd: np.ndarray, u: np.ndarray, goal: np.ndarray, dt: float,
+                    v_lim: np.ndarray, q_lo: np.ndarray, q_hi: np.ndarray, a_lim: np.ndarray,
+                    w_velocity: float, w_position: float, w_acceleration: float,
+                    w_control: float, huber_delta: float, goal_w: float, rest_w: float,
+                    running_goal: bool, derivatives: bool, values: np.ndarray, Q: np.ndarray,
+                    l: np.ndarray, R: np.ndarray, r: np.ndarray) -> None:
+    """The terms of every player's cost that depend on its own joints only.
+
+    q, qd (T+1, N, 6); u (T, N, 6); a_lim (T, 6). Per arm i into values[:, i]: [limits, goal,
+    rest, control] -- hinge-squared velocity / position limit penalties at every knot (times
+    dt), the goal term (terminal, or at every knot but the last with ``running_goal``), the
+    terminal rest term, and the control cost (quadratic, or pseudo-Huber with
+    ``huber_delta`` > 0) plus the acceleration-limit hinge. With ``derivatives``, adds their
+    gradients and (diagonal) Hessians to Q, l (T+1, N, n, n) / (T+1, N, n) and writes the
+    control ones into R (T, N, 6, 6), r (T, N, 6). See costs.py for the terms.
+    """
+    T1, N = q.shape[0], q.shape[1]
+    T = T1 - 1
+    values[:] = 0.0
+    for i in range(N):
+        sq, sv = 2 * DOF * i, 2 * DOF * i + DOF
+        for t in range(T1):
+            for j in range(DOF):
+                v = qd[t, i, j]
+                ov = abs(v) - v_lim[j]
+                if ov > 0.0:
+                    values[0, i] += 0.5 * dt * w_velocity * ov * ov
+                    if derivatives:
+                        l[t, i, sv + j] += dt * w_velocity * ov * (1.0 if v > 0 else -1.0)
+                        Q[t, i, sv + j, sv + j] += dt * w_velocity
+                hi, lo = q[t, i, j] - q_hi[j], q_lo[j] - q[t, i, j]
+                if hi > 0.0 or lo > 0.0:
+                    over = hi if hi > 0.0 else -lo  # signed: the gradient's direction
+                    values[0, i] += 0.5 * dt * w_position * over * over
+                    if derivatives:
+                        l[t, i, sq + j] += dt * w_position * over
+                        Q[t, i, sq + j, sq + j] += dt * w_position
+                err = q[t, i, j] - goal[i, j]
+                if running_goal and t < T:
+                    values[1, i] += 0.5 * dt * goal_w * err * err
+                    if derivatives:
+                        l[t, i, sq + j] += dt * goal_w * err
+                        Q[t, i, sq + j, sq + j] += dt * goal_w
+                elif not running_goal and t == T:
+                    values[1, i] += 0.5 * goal_w * err * err
+                    if derivatives:
+                        l[t, i, sq + j] += goal_w * err
+                        Q[t, i, sq + j, sq + j] += goal_w
+                if t == T:
+                    values[2, i] += 0.5 * rest_w * v * v
+                    if derivatives:
+                        l[t, i, sv + j] += rest_w * v
+                        Q[t, i, sv + j, sv + j] += rest_w
+        for t in range(T):
+            for j in range(DOF):
+                a = u[t, i, j]
+                if huber_delta > 0.0:
+                    root = np.sqrt(1.0 + (a / huber_delta) ** 2)
+                    values[3, i] += dt * w_control * huber_delta * huber_delta * (root - 1.0)
+                    grad, hess = dt * w_control * a / root, dt * w_control / root ** 3
+                else:
+                    values[3, i] += 0.5 * dt * w_control * a * a
+                    grad, hess = dt * w_control * a, dt * w_control
+                oa = abs(a) - a_lim[t, j]
+                if oa > 0.0:
+                    values[3, i] += 0.5 * dt * w_acceleration * oa * oa
+                    grad += dt * w_acceleration * oa * (1.0 if a > 0 else -1.0)
+                    hess += dt * w_acceleration
+                if derivatives:
+                    r[t, i, j] = grad
+                    for k in range(DOF):
+                        R[t, i, j, k] = 0.0
+                    R[t, i, j, j] = hess

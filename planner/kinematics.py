@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .robot import DOF, ArmModel
 
@@ -43,20 +44,33 @@ def forward_kinematics(arm: ArmModel, bases: np.ndarray, q: np.ndarray) -> Frame
     """
     q = np.asarray(q, dtype=float)
     lead = q.shape[:-1]
-    poses = np.empty(lead + (DOF + 1, 4, 4))
-    current = np.broadcast_to(bases, lead + (4, 4))
-    poses[..., 0, :, :] = current
-    c, s = np.cos(q), np.sin(q)
-    for k in range(DOF):
-        # T_k = T_{k-1} * placement_k * Rz(q_k); Rz only mixes the first two columns.
-        joint = current @ arm.joint_placements[k]
-        new = joint.copy()
-        ck, sk = c[..., k, None], s[..., k, None]
-        new[..., :, 0] = joint[..., :, 0] * ck + joint[..., :, 1] * sk
-        new[..., :, 1] = -joint[..., :, 0] * sk + joint[..., :, 1] * ck
-        poses[..., k + 1, :, :] = new
-        current = new
-    return Frames(poses)
+    flat_q = np.ascontiguousarray(q.reshape(-1, DOF))
+    flat_bases = np.ascontiguousarray(np.broadcast_to(bases, lead + (4, 4)).reshape(-1, 4, 4),
+                                      dtype=float)
+    poses = np.empty((len(flat_q), DOF + 1, 4, 4))
+    _chain(flat_bases, np.ascontiguousarray(arm.joint_placements, dtype=float), flat_q, poses)
+    return Frames(poses.reshape(lead + (DOF + 1, 4, 4)))
+
+
+@njit(cache=True, fastmath=True)
+def _chain(bases: np.ndarray, placements: np.ndarray, q: np.ndarray, poses: np.ndarray) -> None:
+    """poses[i, k] = bases[i] * prod_{j<=k} placement_j * Rz(q[i, j]) (k = 0: the base)."""
+    joint = np.empty((4, 4))
+    for i in range(q.shape[0]):
+        poses[i, 0] = bases[i]
+        for k in range(DOF):
+            prev, pl = poses[i, k], placements[k]
+            for r in range(4):
+                for c in range(4):
+                    joint[r, c] = (prev[r, 0] * pl[0, c] + prev[r, 1] * pl[1, c]
+                                   + prev[r, 2] * pl[2, c] + prev[r, 3] * pl[3, c])
+            ck, sk = np.cos(q[i, k]), np.sin(q[i, k])
+            new = poses[i, k + 1]
+            for r in range(4):  # T_k = T_{k-1} * placement_k * Rz(q_k)
+                new[r, 0] = joint[r, 0] * ck + joint[r, 1] * sk
+                new[r, 1] = -joint[r, 0] * sk + joint[r, 1] * ck
+                new[r, 2] = joint[r, 2]
+                new[r, 3] = joint[r, 3]
 
 
 def transform_points(poses: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ import re
 import tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +77,7 @@ class CapsuleSpec:
     def length(self) -> float:
         return float(np.linalg.norm(self.p1 - self.p0))
 
-    @property
+    @cached_property  # built for every collision model: computed once per capsule
     def local_frame(self) -> np.ndarray:
         """4x4 pose of the capsule's own frame (centre, z along the axis) in the link frame."""
         axis = self.p1 - self.p0
