@@ -27,7 +27,8 @@ gets an error reply and no motion. Every request and reply is recorded: in the s
 journal (``<log root>/<UTC time>-serve-<cell>/run.mcap``) and in the MCAP of the job's run
 folder while a job runs (``/ilqarm/service/request``, ``/ilqarm/service/reply``).
 
-Security (``require_authenticated_listen``): the service session listens on 127.0.0.1 only
+Requests are parsed and validated by ``service_requests``; the start-up security check is in
+``service_security`` (``require_authenticated_listen``): the service session listens on 127.0.0.1 only
 unless its config authenticates every peer (Zenoh user/password, or TLS with client
 certificates); an access-control list in the same config decides which identities may query
 the motion services and which may only read the status.
@@ -37,11 +38,9 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import secrets
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -52,9 +51,13 @@ import zenoh
 from hw_adapters import zenoh_session
 from hw_adapters.protocol import AdapterStatus, ControlCode
 from planner.plan import Plan
-from planner.problem import MAX_STEPS, Problem, ProblemError, parse_problem
 
 from .executor import CellLink, ExecutionResult, Executor, ExecutorConfig
+from .service_requests import (KEPT_PLANS, RequestError, parse_execute_request,  # noqa: F401
+                               parse_problem_request, parse_simple_request, problem_in_cell,
+                               validate_plan_in_cell)
+from .service_security import (SecurityError, ListenSecurity, listen_security,  # noqa: F401
+                               load_zenoh_config, require_authenticated_listen)
 
 SERVICE_CONFIG = zenoh_session.CONFIG_DIR / "service.json5"
 CLIENT_CONFIG = zenoh_session.CONFIG_DIR / "client.json5"
@@ -66,17 +69,10 @@ JOB_SERVICES = ("plan", "execute", "run")
 MAX_REQUEST_BYTES = {"plan": 1 << 20, "run": 1 << 20, "execute": 8 << 20,
                      "cancel": 4096, "stop": 4096, "status": 4096}
 MAX_HANDLERS = 16  # requests being handled at once; more get "overloaded" at once
-MAX_ID_CHARS = 64
 CANCEL_WAIT_S = 10.0  # a cancel / stop waits this long for the job to end
 STATUS_PERIOD_S = (0.5, 0.1)  # status publication period when idle / while a job runs
 MONITOR_PERIOD_S = 0.05
-KEPT_PLANS = 32
 
-# Config keys holding file names; a relative name is relative to the config file's folder.
-_PATH_KEYS = ("transport/auth/usrpwd/dictionary_file", "transport/link/tls/root_ca_certificate",
-              "transport/link/tls/listen_private_key", "transport/link/tls/listen_certificate",
-              "transport/link/tls/connect_private_key", "transport/link/tls/connect_certificate")
-EXAMPLE_PASSWORD_PREFIX = "change-me"
 
 
 def service_key(cell: str, service: str) -> str:
@@ -85,298 +81,6 @@ def service_key(cell: str, service: str) -> str:
 
 def status_key(cell: str) -> str:
     return f"ilqarm/{cell}/status"
-
-
-# ---------------------------------------------------------------------------------------------
-# Zenoh configs and the start-up security check
-
-class SecurityError(RuntimeError):
-    """The service would listen beyond loopback without authenticating its peers."""
-
-
-def _config_value(config: zenoh.Config, key: str) -> Any:
-    try:
-        return json.loads(config.get_json(key))
-    except Exception:  # noqa: BLE001 - a key this zenoh does not know: unset
-        return None
-
-
-def load_zenoh_config(path: str | Path, **overrides) -> zenoh.Config:
-    """``zenoh_session.load_config(path, **overrides)`` with the credential, certificate and
-    key file names made absolute (relative names are relative to the config file's folder)."""
-    config = zenoh_session.load_config(path, **overrides)
-    base = Path(path).resolve().parent
-    for key in _PATH_KEYS:
-        value = _config_value(config, key)
-        if isinstance(value, str) and value and not Path(value).is_absolute():
-            config.insert_json5(key, json.dumps(str(base / value)))
-    return config
-
-
-@dataclass(frozen=True)
-class ListenSecurity:
-    """How a session's listening endpoints are protected."""
-
-    endpoints: tuple[str, ...]
-    exposed: tuple[str, ...]  # endpoints that are not loopback
-    usrpwd: bool  # a credentials dictionary authenticates every peer
-    mtls: bool  # TLS with client certificates on every exposed endpoint
-    acl: bool  # access control enabled
-
-    @property
-    def authenticated(self) -> bool:
-        return self.usrpwd or self.mtls
-
-    def describe(self) -> str:
-        auth = [n for n, on in (("user/password", self.usrpwd), ("TLS client certificates", self.mtls)) if on]
-        return (f"listening on {', '.join(self.endpoints) or 'nothing'}; authentication: "
-                f"{', '.join(auth) or 'none'}; access control: {'on' if self.acl else 'off'}")
-
-
-def _dictionary_users(path: str) -> dict[str, str]:
-    users = {}
-    for line in Path(path).read_text().splitlines():
-        line = line.strip()
-        if line and not line.startswith("#") and ":" in line:
-            user, password = line.split(":", 1)
-            users[user] = password
-    return users
-
-
-def listen_security(config: zenoh.Config) -> ListenSecurity:
-    """What protects ``config``'s listening endpoints (raises SecurityError for a credentials
-    dictionary that cannot be read, is empty, or still holds an example password)."""
-    endpoints = tuple(zenoh_session.config_endpoints(config, "listen/endpoints"))
-    exposed = tuple(e for e in endpoints if not zenoh_session.is_loopback_endpoint(e))
-    dictionary = _config_value(config, "transport/auth/usrpwd/dictionary_file")
-    usrpwd = False
-    if dictionary:
-        try:
-            users = _dictionary_users(dictionary)
-        except OSError as exc:
-            raise SecurityError(f"credentials file {dictionary}: {exc.strerror or exc}") from exc
-        if not users:
-            raise SecurityError(f"credentials file {dictionary}: no user:password line")
-        examples = [u for u, pw in users.items() if pw.lower().startswith(EXAMPLE_PASSWORD_PREFIX)]
-        if examples:
-            raise SecurityError(f"credentials file {dictionary}: example password for "
-                                f"{', '.join(sorted(examples))}; set real passwords first")
-        usrpwd = True
-    tls = _config_value(config, "transport/link/tls") or {}
-    mtls = bool(tls.get("enable_mtls") and tls.get("root_ca_certificate") and exposed
-                and all(e.split("/", 1)[0] in ("tls", "quic") for e in exposed))
-    acl = bool((_config_value(config, "access_control") or {}).get("enabled"))
-    return ListenSecurity(endpoints, exposed, usrpwd, mtls, acl)
-
-
-def require_authenticated_listen(config: zenoh.Config, what: str) -> ListenSecurity:
-    """Refuse (SecurityError) a session that listens beyond loopback without authentication."""
-    security = listen_security(config)
-    if security.exposed and not security.authenticated:
-        raise SecurityError(
-            f"{what}: refusing to listen on {', '.join(security.exposed)} without authentication: "
-            f"configure transport.auth.usrpwd (a credentials dictionary) or TLS with client "
-            f"certificates (transport.link.tls.enable_mtls), see docs/remote.md; or listen on "
-            f"127.0.0.1 only")
-    return security
-
-
-# ---------------------------------------------------------------------------------------------
-# requests
-
-class RequestError(Exception):
-    """A request that gets an error reply (and causes no motion)."""
-
-    def __init__(self, code: str, message: str, field_name: str | None = None):
-        super().__init__(f"{code}: {message}")
-        self.code, self.message, self.field = code, message, field_name
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {"code": self.code, "message": self.message}
-        if self.field:
-            out["field"] = self.field
-        return out
-
-
-def _no_constant(name: str) -> None:
-    raise ValueError(f"{name} is not allowed")
-
-
-def _text(payload: bytes) -> str:
-    try:
-        return payload.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise RequestError("bad_request", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-
-
-def _json_object(text: str) -> dict[str, Any]:
-    try:
-        data = json.loads(text, parse_constant=_no_constant)
-    except (ValueError, RecursionError) as exc:
-        raise RequestError("bad_request", f"not JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise RequestError("bad_request", f"must be a JSON object, got {type(data).__name__}")
-    return data
-
-
-def _check_fields(data: dict[str, Any], allowed: tuple[str, ...]) -> None:
-    for key in data:
-        if key not in allowed:
-            raise RequestError("bad_request", f"unknown field (allowed: {', '.join(allowed)})", str(key)[:64])
-
-
-def _client_id(data: dict[str, Any]) -> str:
-    cid = data.get("id", "")
-    if not isinstance(cid, str) or len(cid) > MAX_ID_CHARS or not cid.isprintable():
-        raise RequestError("bad_request", f"must be a printable string of at most {MAX_ID_CHARS} characters", "id")
-    return cid
-
-
-def _flag(data: dict[str, Any], key: str, default: bool) -> bool:
-    value = data.get(key, default)
-    if not isinstance(value, bool):
-        raise RequestError("bad_request", "must be true or false", key)
-    return value
-
-
-def parse_simple_request(payload: bytes) -> tuple[str, str]:
-    """status / cancel / stop: empty, or ``{"id"?: str, "reason"?: str}``; -> (id, reason)."""
-    if not payload.strip():
-        return "", ""
-    data = _json_object(_text(payload))
-    _check_fields(data, ("id", "reason"))
-    reason = data.get("reason", "")
-    if not isinstance(reason, str) or len(reason) > 200 or not reason.isprintable():
-        raise RequestError("bad_request", "must be a printable string of at most 200 characters", "reason")
-    return _client_id(data), reason
-
-
-@dataclass(frozen=True)
-class ProblemRequest:
-    """A plan or run request: the problem and the planner limits asked for."""
-
-    problem: Problem
-    client_id: str = ""
-    time_limit: float | None = None
-    max_iterations: int | None = None
-    wait: bool = True
-
-
-def parse_problem_request(payload: bytes, robot, *, allow_wait: bool) -> ProblemRequest:
-    """The problem file itself (TOML, or a JSON object with the file's keys), or a JSON envelope
-    ``{"problem": <table or TOML text>, "time_limit"?, "max_iterations"?, "wait"? (run), "id"?}``.
-    Parsed and validated like a file: schema, limits, start/goal collisions (ProblemError ->
-    ``bad_problem`` naming the field)."""
-    from planner.collision import check_problem_states
-
-    text = _text(payload)
-    options: dict[str, Any] = {}
-    if text.lstrip().startswith("{"):
-        data = _json_object(text)
-        if "problem" in data:
-            allowed = ("problem", "time_limit", "max_iterations", "id") + (("wait",) if allow_wait else ())
-            _check_fields(data, allowed)
-            options = data
-            raw = data["problem"]
-            if isinstance(raw, str):
-                raw = _toml_table(raw)
-            elif not isinstance(raw, dict):
-                raise RequestError("bad_problem", "must be a problem table or its TOML text", "problem")
-        else:
-            raw = data
-    else:
-        raw = _toml_table(text)
-    time_limit = options.get("time_limit")
-    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, (int, float))
-                                   or not math.isfinite(time_limit) or time_limit <= 0):
-        raise RequestError("bad_request", "must be a positive number of seconds", "time_limit")
-    max_iterations = options.get("max_iterations")
-    if max_iterations is not None and (isinstance(max_iterations, bool) or not isinstance(max_iterations, int)
-                                       or max_iterations <= 0):
-        raise RequestError("bad_request", "must be a positive integer", "max_iterations")
-    try:
-        problem = parse_problem(raw, default_name="remote", robot=robot)
-        check_problem_states(problem)
-    except ProblemError as exc:
-        raise RequestError("bad_problem", str(exc), exc.field) from None
-    except RecursionError:
-        raise RequestError("bad_problem", "nested too deeply") from None
-    return ProblemRequest(problem, _client_id(options), float(time_limit) if time_limit else None,
-                          max_iterations, _flag(options, "wait", True))
-
-
-def _toml_table(text: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except (ValueError, RecursionError) as exc:  # tomllib.TOMLDecodeError is a ValueError
-        raise RequestError("bad_problem", f"TOML syntax error: {exc}") from None
-
-
-@dataclass(frozen=True)
-class ExecuteRequest:
-    plan: Plan
-    plan_id: str = ""
-    client_id: str = ""
-    wait: bool = True
-
-
-def parse_execute_request(payload: bytes, plans: dict[str, Plan]) -> ExecuteRequest:
-    """``{"plan_id": ...}`` (a plan this service made) or ``{"plan": <plan JSON>}``, with
-    ``"wait"?`` (default true: reply when the motion has ended) and ``"id"?``."""
-    data = _json_object(_text(payload))
-    _check_fields(data, ("plan", "plan_id", "wait", "id"))
-    if ("plan" in data) == ("plan_id" in data):
-        raise RequestError("bad_request", "give exactly one of plan_id and plan", "plan")
-    plan_id = ""
-    if "plan_id" in data:
-        plan_id = data["plan_id"]
-        if not isinstance(plan_id, str) or plan_id not in plans:
-            raise RequestError("unknown_plan", f"no plan {str(plan_id)[:64]!r} on this service "
-                                               f"(it keeps the last {KEPT_PLANS})", "plan_id")
-        plan = plans[plan_id]
-    else:
-        if not isinstance(data["plan"], dict):
-            raise RequestError("bad_plan", "must be a plan object (as ilqarm plan writes it)", "plan")
-        try:
-            plan = Plan.from_dict(data["plan"])
-        except Exception as exc:  # noqa: BLE001 - any malformed plan is bad input
-            raise RequestError("bad_plan", f"{type(exc).__name__}: {exc}"[:500], "plan") from None
-    return ExecuteRequest(plan, plan_id, _client_id(data), _flag(data, "wait", True))
-
-
-def problem_in_cell(problem: Problem, cell) -> None:
-    """The problem's arms must be the cell's, in its order, on its bases (RequestError)."""
-    names = [a.name for a in cell.arms]
-    if [a.name for a in problem.arms] != names:
-        raise RequestError("bad_problem", f"the arms must be the cell's {names}, in this order", "arms")
-    for i, (arm, cell_arm) in enumerate(zip(problem.arms, cell.arms)):
-        if not np.allclose(arm.base, cell_arm.base, atol=1e-6):
-            raise RequestError("bad_problem", f"base {arm.base.tolist()} is not the cell's "
-                                              f"{list(cell_arm.base)}", f"arms[{i}].base")
-
-
-def validate_plan_in_cell(plan: Plan, cell) -> dict[str, Any]:
-    """A plan's continuous motion judged in the cell (its arms, bases and obstacles) by the
-    planner's validator: collisions, position/velocity/acceleration limits, goal, rest.
-    Returns the validation report; RequestError ``rejected`` when it fails."""
-    from planner.validate import CellValidator
-
-    names = [a.name for a in cell.arms]
-    if list(plan.arm_names) != names:
-        raise RequestError("rejected", f"plan arms {list(plan.arm_names)} are not the cell's {names}", "plan")
-    if plan.steps > MAX_STEPS:
-        raise RequestError("rejected", f"at most {MAX_STEPS} steps (got {plan.steps})", "plan")
-    goal = plan.goal if plan.goal is not None else plan.q[-1]
-    try:
-        problem = cell.problem(plan.q[0], goal, name=plan.problem or cell.name, dt=plan.dt,
-                               horizon=plan.duration)
-    except ProblemError as exc:
-        raise RequestError("rejected", f"plan start or goal: {exc}", "plan") from None
-    report = CellValidator(problem).validate(plan.q, plan.qd, plan.qdd)
-    if not report.valid:
-        raise RequestError("rejected", "plan fails validation in the cell: "
-                           + "; ".join(report.issues[:5]), "plan")
-    return report.to_dict()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -664,7 +368,8 @@ class Service:
         with self._lock:
             running = self._job
             if running is None and not self._closing.is_set():
-                job = Job(f"j-{secrets.token_hex(4)}", kind, request_id, query, t_recv)
+                job = Job(f"j-{secrets.token_hex(4)}", kind, request_id, query, t_recv,
+                          state="executing" if kind == "execute" else "planning")
                 self._job = job
         if running is not None or self._closing.is_set():
             what = f"{running.kind} job {running.id} is {running.state}" if running else "the service is closing"
