@@ -21,7 +21,8 @@ active pair, so every player's Q is positive semi-definite and R positive defini
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -59,8 +60,21 @@ class CostWeights:
 class CostEvaluation:
     costs: np.ndarray  # (N,) total cost of every player
     distances: CellDistances
-    game: LQGame | None = None  # quadratic approximation (when derivatives were requested)
     breakdown: dict[str, np.ndarray] | None = None  # term -> (N,) cost
+    _quadratize: Callable[[], LQGame] | None = field(default=None, repr=False)
+    _game: LQGame | None = field(default=None, repr=False)
+
+    @property
+    def game(self) -> LQGame | None:
+        """The quadratic approximation (when derivatives were requested), built on first use:
+        line-search trials that are rejected never need it."""
+        if self._game is None and self._quadratize is not None:
+            self._game, self._quadratize = self._quadratize(), None
+        return self._game
+
+
+# Q, l, R, r placeholders of the right dimensions when only values are wanted
+_NO_DERIVATIVES = (np.empty((0,) * 4), np.empty((0,) * 3), np.empty((0,) * 4), np.empty((0,) * 3))
 
 
 def _hinge(d: np.ndarray, margin: float) -> np.ndarray:
@@ -126,29 +140,18 @@ class GameCost:
         sample_tau = np.concatenate([np.tile(tau, T), [0.0]])
         sample_w = np.full(T * S + 1, dt / S)  # collision penalties integrate over time
         dist = self.cell.evaluate(q_samples, gradients=derivatives, active_below=ds)
-        n = 2 * DOF * N
-        costs = {}
-        if derivatives:
-            Q = np.zeros((T + 1, N, n, n))
-            l = np.zeros((T + 1, N, n))
         scale = self.collision_scale
-
-        def own_block(weight: float, group, name: str) -> None:
-            """Pairs that only involve arm i's joints: d (samples, N, K)."""
+        costs = {}
+        # (weight, hinge, group, inter) of every penalty group, for the derivatives
+        penalties: list[tuple[float, np.ndarray, object, bool]] = []
+        for weight, group, name in ((w.self_collision, dist.self_, "self"),
+                                    (w.environment, dist.env, "environment")):
             if group.d.shape[-1] == 0 or weight == 0:
                 costs[name] = np.zeros(N)
-                return
-            a = _hinge(group.d, ds)
+                continue
+            a = _hinge(group.d, ds)  # (samples, N, K): pairs that involve one arm's joints
             costs[name] = 0.5 * weight * scale * np.einsum("m,mnk->n", sample_w, a * a)
-            if derivatives and len(group.active[0]):
-                j, arm, _ = group.active
-                ww = weight * scale * sample_w[j]
-                add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], arm, group.active_grad,
-                                   arm, group.active_grad, -ww * a[group.active], ww, False)
-
-        own_block(w.self_collision, dist.self_, "self")
-        own_block(w.environment, dist.env, "environment")
-
+            penalties.append((weight, a, group, False))
         # Inter-arm pairs: both arms' players pay, and each player's Hessian couples both arms.
         inter_cost = np.zeros(N)
         pairs = self.cell.arm_pairs
@@ -157,29 +160,36 @@ class GameCost:
             per_pair = 0.5 * w.inter_arm * scale * np.einsum("m,mpk->p", sample_w, a * a)
             np.add.at(inter_cost, pairs[:, 0], per_pair)
             np.add.at(inter_cost, pairs[:, 1], per_pair)
-            if derivatives and len(dist.inter.active[0]):
-                j, pp, _ = dist.inter.active
-                ww = w.inter_arm * scale * sample_w[j]
-                add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], pairs[pp, 0],
-                                   dist.inter.active_grad, pairs[pp, 1], dist.inter.active_grad_b,
-                                   -ww * a[dist.inter.active], ww, True)
+            penalties.append((w.inter_arm, a, dist.inter, True))
         costs["inter_arm"] = inter_cost
 
         # Limits, goal, rest and control: per arm, diagonal derivatives.
+        joint_args = (q, qd, u, self.goal, dt, self.v_lim, self.q_lo, self.q_hi,
+                      self.a_lim[:T, 0], w.velocity, w.position, w.acceleration, w.control,
+                      float(w.pseudo_huber_delta or 0.0), w.goal * self.terminal_scale,
+                      w.rest * self.terminal_scale, w.running_goal)
         values = np.empty((4, N))
-        if derivatives:
-            R, r = np.empty((T, N, DOF, DOF)), np.empty((T, N, DOF))
-        else:  # placeholders of the right dimensions: nothing is written
-            Q, l, R, r = np.empty((0,) * 4), np.empty((0,) * 3), np.empty((0,) * 4), np.empty((0,) * 3)
-        add_joint_terms(q, qd, u, self.goal, dt, self.v_lim, self.q_lo, self.q_hi,
-                        self.a_lim[:T, 0], w.velocity, w.position, w.acceleration, w.control,
-                        float(w.pseudo_huber_delta or 0.0), w.goal * self.terminal_scale,
-                        w.rest * self.terminal_scale, w.running_goal, derivatives, values,
-                        Q, l, R, r)
+        add_joint_terms(*joint_args, False, values, *_NO_DERIVATIVES)
         for key, row in zip(("limits", "goal", "rest", "control"), values):
             costs[key] = row
         total = sum(costs.values())
         if not derivatives:
             return CostEvaluation(total, dist, breakdown=costs)
-        game = LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
-        return CostEvaluation(total, dist, game=game, breakdown=costs)
+
+        def quadratize() -> LQGame:
+            n = 2 * DOF * N
+            Q, l = np.zeros((T + 1, N, n, n)), np.zeros((T + 1, N, n))
+            R, r = np.empty((T, N, DOF, DOF)), np.empty((T, N, DOF))
+            for weight, a, group, inter in penalties:
+                if len(group.active[0]) == 0:
+                    continue
+                j, g = group.active[0], group.active[1]
+                ww = weight * scale * sample_w[j]
+                arm_a, arm_b = (pairs[g, 0], pairs[g, 1]) if inter else (g, g)
+                grad_b = group.active_grad_b if inter else group.active_grad
+                add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], arm_a, group.active_grad,
+                                   arm_b, grad_b, -ww * a[group.active], ww, inter)
+            add_joint_terms(*joint_args, True, np.empty((4, N)), Q, l, R, r)
+            return LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
+
+        return CostEvaluation(total, dist, breakdown=costs, _quadratize=quadratize)

@@ -157,18 +157,23 @@ def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, s
                 d[m, k] = np.inf
                 continue
             a, b = ia[k], ib[k]
+            # Broad phase on scalars (no array views: they cost more than the test itself).
             if b < E:
-                b0, b1, bm, bb, rb = w0[m, b], w1[m, b], mid[m, b], bound[b], rad[b]
+                dx, dy, dz = mid[m, a, 0] - mid[m, b, 0], mid[m, a, 1] - mid[m, b, 1], mid[m, a, 2] - mid[m, b, 2]
+                gap = np.sqrt(dx * dx + dy * dy + dz * dz) - bound[a] - bound[b]
             else:
                 j = b - E
-                b0, b1, bm, bb, rb = s0[j], s1[j], smid[j], sbound[j], srad[j]
-            am = mid[m, a]
-            gap = np.sqrt((am[0] - bm[0]) ** 2 + (am[1] - bm[1]) ** 2 + (am[2] - bm[2]) ** 2) \
-                - bound[a] - bb
+                dx, dy, dz = mid[m, a, 0] - smid[j, 0], mid[m, a, 1] - smid[j, 1], mid[m, a, 2] - smid[j, 2]
+                gap = np.sqrt(dx * dx + dy * dy + dz * dz) - bound[a] - sbound[j]
             if gap >= exact_below:
                 d[m, k] = gap
                 continue
-            dist = capsule_distance(w0[m, a], w1[m, a], rad[a], b0, b1, rb, pa[n], pb[n], normal[n])
+            if b < E:
+                dist = capsule_distance(w0[m, a], w1[m, a], rad[a], w0[m, b], w1[m, b], rad[b],
+                                        pa[n], pb[n], normal[n])
+            else:
+                dist = capsule_distance(w0[m, a], w1[m, a], rad[a], s0[j], s1[j], srad[j],
+                                        pa[n], pb[n], normal[n])
             d[m, k] = dist
             if dist < threshold:
                 act_m[n], act_k[n] = m, k

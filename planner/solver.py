@@ -23,7 +23,7 @@ from .collision import CellCollision
 from .costs import CostEvaluation, CostWeights, GameCost
 from .dynamics import join_state, rest_to_rest_profile, rollout_open_loop, split_state, system_matrices
 from .kernels import double_integrator_rollout
-from .lq_game import LQStrategy, solve_lq_game
+from .lq_game import LQGame, LQStrategy, solve_lq_game
 from .plan import Plan
 from .problem import Problem
 from .robot import DOF
@@ -159,12 +159,11 @@ class ILQGameSolver:
             min_substeps=self.options.validation_substeps,
             goal_tolerance=self.options.goal_tolerance, rest_tolerance=self.options.rest_tolerance)
 
-    def _evaluate(self, X, U, derivatives=True) -> CostEvaluation:
-        ev = self.cost.evaluate(X, U, derivatives)
-        if ev.game is not None:
-            ev.game.A, ev.game.B = self.A, self.B
-            ev.game.double_integrator_dt = self.problem.dt
-        return ev
+    def _local_game(self, ev: CostEvaluation) -> LQGame:
+        """The LQ game around an evaluated trajectory: its cost quadratization and the dynamics."""
+        game = ev.game
+        game.A, game.B, game.double_integrator_dt = self.A, self.B, self.problem.dt
+        return game
 
     def _knot_feasible(self, X: np.ndarray, ev: CostEvaluation) -> bool:
         o, lim = self.options, self.problem.robot.limits
@@ -219,14 +218,14 @@ class ILQGameSolver:
         self.cost.substeps = GameCost.default_substeps(p, o.weights)
         x0 = join_state(np.array([a.start for a in p.arms]), np.zeros((N, DOF)))
         X = rollout_open_loop(x0, U, p.dt, N)
-        ev = self._evaluate(X, U)
+        ev = self.cost.evaluate(X, U)
         merit = float(ev.costs.sum())
         escalations, converged, report = 0, False, None
         message = "iteration limit reached"
         while not budget.exhausted():
             budget.used += 1
             report = None
-            strategy = solve_lq_game(ev.game)
+            strategy = solve_lq_game(self._local_game(ev))
             eta, accepted, change = o.initial_step, None, None
             q_old, _ = split_state(X, N)
             for _ in range(o.line_search_steps):
@@ -235,7 +234,7 @@ class ILQGameSolver:
                     # Convergence is judged on the full LQ step, not on the step the line
                     # search kept: a short accepted step says nothing about stationarity.
                     change = float(np.max(np.abs(split_state(Xn, N)[0] - q_old)))
-                evn = self._evaluate(Xn, Un)
+                evn = self.cost.evaluate(Xn, Un)
                 if float(evn.costs.sum()) < merit:
                     accepted = (Xn, Un, evn)
                     break
@@ -264,7 +263,7 @@ class ILQGameSolver:
                 if colliding and not sampled_contact and self.cost.substeps < o.max_collision_substeps:
                     # The contact falls between the cost's collision samples: sample finer.
                     self.cost.substeps *= 2
-                    ev = self._evaluate(X, U)
+                    ev = self.cost.evaluate(X, U)
                     merit = float(ev.costs.sum())
                 elif escalations < o.max_escalations and (colliding or accepted is None):
                     # Stuck: in contact, or at a point where no step lowers the cost without
@@ -274,7 +273,7 @@ class ILQGameSolver:
                         self.cost.collision_scale *= o.collision_escalation
                     else:
                         self.cost.terminal_scale *= o.collision_escalation
-                    ev = self._evaluate(X, U)
+                    ev = self.cost.evaluate(X, U)
                     merit = float(ev.costs.sum())
                 elif accepted is None or colliding:
                     message = "converged in collision" if colliding else "no descent step"
