@@ -193,7 +193,6 @@ class Service:
         self._requests = 0
         self._last_run: str | None = None
         self._last_result: dict[str, Any] | None = None
-        self._arms: list[dict[str, Any]] = []
         self._started = time.monotonic()
         self._closing = threading.Event()
         self._queryables: list = []
@@ -248,11 +247,9 @@ class Service:
         return arms
 
     def status(self) -> dict[str, Any]:
+        arms = self._arm_snapshot()  # fresh: the latest report of every arm
         with self._lock:
-            job, arms = self._job, list(self._arms)
-            last_run, last_result = self._last_run, self._last_result
-        if not arms:  # before the monitor's first snapshot
-            arms = self._arm_snapshot()
+            job, last_run, last_result = self._job, self._last_run, self._last_result
         problems = []
         for a in arms:
             if not a["alive"] or a["q"] is None:
@@ -277,13 +274,11 @@ class Service:
             pass
 
     def _monitor_loop(self) -> None:
-        """Drains the adapters' state reports, keeps the snapshot for status, publishes."""
+        """Drains the adapters' state reports and publishes the status and progress events."""
         last_publish = 0.0
         while not self._closing.wait(MONITOR_PERIOD_S):
-            arms = self._arm_snapshot()
-            with self._lock:
-                self._arms = arms
-                busy = self._job is not None
+            self.link.states()  # decode what arrived (a running motion's loop does it too)
+            busy = self._job is not None
             while self._events:
                 self._publish(self._events.popleft())
             now = time.monotonic()

@@ -163,7 +163,7 @@ def test_plan_run_busy_cancel(service):
         q = joints(status)
         assert np.max(np.abs(q - moving)) < 0.5  # stopped on the way, not at either end
         assert np.max(np.abs(q[:, 0] - 2.342)) > 0.05 and np.max(np.abs(q[:, 0] - 3.942)) > 0.05
-        deadline = time.monotonic() + 2.0  # the status snapshot is up to 50 ms old
+        deadline = time.monotonic() + 2.0  # the adapters come to rest after the last command
         while np.max(np.abs([a["qd"] for a in status["arms"]])) >= 1e-3:
             assert time.monotonic() < deadline, "the arms did not come to rest"
             time.sleep(0.05)
@@ -220,6 +220,26 @@ def test_bad_requests_get_errors_and_no_motion(service):
     assert collides.value.code == "rejected"
     status = client.status()
     assert status["state"] == "idle" and np.allclose(joints(status), before, atol=1e-6)
+
+
+def test_stop_holds_the_adapters_until_the_next_motion(service):
+    _, client, _ = service
+    stopped = client.stop("test stop")
+    assert stopped["stopped"] and stopped["cancelled"] is False
+    assert set(stopped["adapters"].values()) == {"STOPPED"}
+    status = client.status()
+    assert status["state"] == "idle" and {a["status"] for a in status["arms"]} == {"STOPPED"}
+    # plan from wherever the arms are back to the default start: the run resets the adapters
+    here = joints(status)
+    import tomllib
+
+    raw = tomllib.loads(PROBLEM.read_text())
+    for arm, q in zip(raw["arms"], here):
+        arm["goal"], arm["start"] = arm["start"], [float(v) for v in q]
+    raw["name"] = "home"
+    result = client.run(raw, timeout=120)
+    assert result["outcome"] == "succeeded", result
+    assert np.allclose(joints(client.status()), [[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
 
 def test_client_without_service_fails_clearly():

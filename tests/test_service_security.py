@@ -141,7 +141,8 @@ def test_tls_client_certificates_and_common_name_acl(tmp_path):
                 time.sleep(0.3)
         with operator:
             status = operator.status(timeout=5)
-            assert status["cell"] == CELL
+            assert status["cell"] == CELL  # no adapters were started for this service:
+            assert status["state"] == "faulted" and "no adapter" in status["fault"]
             reply = operator.request("execute", b"{}", timeout=5)  # reaches the service: an error reply
             assert reply.data["error"]["code"] == "bad_request"
         with client("viewer") as viewer:
