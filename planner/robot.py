@@ -73,7 +73,7 @@ class CapsuleSpec:
     p1: np.ndarray
     radius: float
 
-    @property
+    @cached_property
     def length(self) -> float:
         return float(np.linalg.norm(self.p1 - self.p0))
 

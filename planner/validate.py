@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .collision import CellCollision
-from .kinematics import transform_points
+from .kinematics import cross, transform_points
 from .problem import Problem
 from .robot import DOF
 
@@ -94,7 +94,7 @@ class CellValidator:
         poses = frames.poses[:, :, cell.joint]
         ends = np.stack([transform_points(poses, cell.p0), transform_points(poses, cell.p1)])
         lever_vec = ends[:, :, :, :, None, :] - frames.origins[None, :, :, None]  # (2,T,N,C,6,3)
-        lever = np.linalg.norm(np.cross(lever_vec, frames.axes[None, :, :, None]), axis=-1).max(0)
+        lever = np.sqrt((cross(lever_vec, frames.axes[None, :, :, None]) ** 2).sum(-1)).max(0)
         moving = np.arange(1, DOF + 1)[None, :] <= cell.joint[:, None]  # (C, 6)
         # downstream slack for joint j: sum over joints k > j of path_k * chain reach_k
         reach = path[:, :, None, :] * self.chain_reach  # (T, N, C, 6)
