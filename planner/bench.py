@@ -169,38 +169,40 @@ OnResult = Callable[[str, str, int, int, "Plan | None"], None]
 OnRecord = Callable[[InstanceResult], None]
 
 
+def run_instance(scenario: str, variant: str, index: int, total: int, problem: Problem,
+                 options: PlannerOptions, solve: Callable[[Problem, PlannerOptions], Plan],
+                 on_result: OnResult | None = None,
+                 on_record: OnRecord | None = None) -> InstanceResult:
+    """Plan one instance; then ``on_result(scenario, variant, index, total, plan)`` (``plan`` is
+    None when the planner raised; that instance counts as a failure with
+    ``InstanceResult.error`` set) and ``on_record(result)`` with its ``InstanceResult``."""
+    t0 = time.perf_counter()
+    try:
+        plan = solve(problem, options)
+    except Exception as exc:  # a solver bug must not stop a 1500-instance run
+        plan = None
+        detail = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        res = failed_result(scenario, variant, index, problem, detail, time.perf_counter() - t0)
+    else:
+        res = result_from_plan(scenario, variant, index, problem, plan)
+    if on_result is not None:
+        on_result(scenario, variant, index, total, plan)
+    if on_record is not None:
+        on_record(res)
+    return res
+
+
 def run_variant(scenario: str, variant: str, problems: Sequence[Problem],
                 options: PlannerOptions | None = None,
                 on_result: OnResult | None = None,
                 planner: Callable[[Problem, PlannerOptions], Plan] | None = None,
                 on_record: OnRecord | None = None,
                 ) -> list[InstanceResult]:
-    """Plan every problem with one variant.
-
-    After each instance: ``on_result(scenario, variant, index, total, plan)`` (``plan`` is None
-    when the planner raised; that instance counts as a failure with ``InstanceResult.error``
-    set), then ``on_record(result)`` with its ``InstanceResult``.
-    """
+    """Plan every problem with one variant (``run_instance`` for each)."""
     opts = options if options is not None else PlannerOptions.variant(variant)
     solve = planner or (lambda p, o: run_planner(p, o))
-    results = []
-    total = len(problems)
-    for i, problem in enumerate(problems):
-        t0 = time.perf_counter()
-        try:
-            plan = solve(problem, opts)
-        except Exception as exc:  # a solver bug must not stop a 1500-instance run
-            plan = None
-            detail = traceback.format_exception_only(type(exc), exc)[-1].strip()
-            res = failed_result(scenario, variant, i, problem, detail, time.perf_counter() - t0)
-        else:
-            res = result_from_plan(scenario, variant, i, problem, plan)
-        results.append(res)
-        if on_result is not None:
-            on_result(scenario, variant, i, total, plan)
-        if on_record is not None:
-            on_record(res)
-    return results
+    return [run_instance(scenario, variant, i, len(problems), problem, opts, solve, on_result,
+                         on_record) for i, problem in enumerate(problems)]
 
 
 def run_benchmark(instances: dict[str, Sequence[Problem]], variants: Sequence[str] = VARIANTS,
@@ -226,24 +228,29 @@ def run_planners(instances: dict[str, Sequence[Problem]], planners: Sequence[str
                  on_result: OnResult | None = None,
                  on_record: OnRecord | None = None,
                  ) -> list[InstanceResult]:
-    """Run planners from ``planner.baselines`` (``ilq``, ``rrtconnect``, ``rrtstar``, ``chomp``,
-    ``br-chomp``) on each scenario's instances -- the same instances, the same time limit
+    """Run planners from ``planner.baselines`` (``strategy``, ``ilq``, ``rrtconnect``,
+    ``rrtstar``, ``chomp``, ``br-chomp``) on each scenario's instances -- the same instances, the same time limit
     (``settings['time_limit']``, default 120 s) -- and judge every plan the same way
     (``baselines.judge``: the shared validator, knot dynamics, start, time limit). The result's
-    ``variant`` is the planner name."""
+    ``variant`` is the planner name. Instances are run one after the other, each by every
+    planner in turn."""
     from .baselines import get_planner, judge
 
     settings = dict(settings or {})
     time_limit = float(settings.setdefault("time_limit", 120.0))
     fns = {name: get_planner(name) for name in planners}  # unknown names fail before any work
     results: list[InstanceResult] = []
+    solvers = {name: (lambda problem, _options, fn=fns[name]:
+                      judge(problem, fn(problem, **settings), time_limit=time_limit))
+               for name in planners}
+    options = PlannerOptions()
     for scenario, problems in instances.items():
-        for name in planners:
-            def solve(problem: Problem, _options, fn=fns[name]) -> Plan:
-                return judge(problem, fn(problem, **settings), time_limit=time_limit)
-
-            results += run_variant(scenario, name, problems, PlannerOptions(), on_result, solve,
-                                   on_record)
+        # Instance by instance, every planner in turn: planners compared on one instance run
+        # under the same machine load (the machine may be shared), minutes apart at most.
+        for i, problem in enumerate(problems):
+            for name in planners:
+                results.append(run_instance(scenario, name, i, len(problems), problem, options,
+                                            solvers[name], on_result, on_record))
     return results
 
 

@@ -4,7 +4,7 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
 
 1. ``ilq:straight`` / ``ilq:retract`` -- the ILQ game from its default initializations
    (``PlannerOptions.initializations``) in turn, each with at most ``game_iterations``
-   iterations. Most instances end here, exactly as the pure game would solve them (the same
+   iterations, all within ``game_time_share`` of the time limit. Most instances end here, exactly as the pure game would solve them (the same
    iterates, the same plan).
 2. ``ilq:rrt-warm`` -- when the game has not reached a validated plan: a collision-free path
    from RRT-Connect over the stacked joint space (``planner.sampling``, seeded per problem,
@@ -59,6 +59,7 @@ ROUTES = ("ilq:straight", "ilq:retract", "ilq:rrt-warm", "rrt-smoothed", "rrt-po
 class StrategyOptions:
     game: PlannerOptions = field(default_factory=PlannerOptions)  # weights, tolerances, validation
     game_iterations: int = 50  # stage 1, per default initialization
+    game_time_share: float = 0.5  # stage 1 ends by this share of time_limit (room for sampling)
     warm_iterations: int = 60  # stage 2, per sampling path (0: no refinement, stage 3 directly)
     warm_starts: int = 1  # sampling paths tried (seeds 0, 1, ...)
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
@@ -125,13 +126,14 @@ class StrategyPlanner:
         return self._solvers[steps]
 
     def _game(self, steps: int, iterations: int, initial: np.ndarray | str, route: str | None,
-              path: SampledPath | None = None) -> Plan:
-        """Run the game with a budget of ``iterations`` from controls or a named initialization;
-        ``route`` None: the initialization's."""
+              path: SampledPath | None = None, seconds: float | None = None) -> Plan:
+        """Run the game with a budget of ``iterations`` (and ``seconds``, at most what is left)
+        from controls or a named initialization; ``route`` None: the initialization's."""
         solver = self._solver(steps)
         named = isinstance(initial, str)
+        seconds = self.remaining() if seconds is None else min(seconds, self.remaining())
         solver.options = replace(self.options.game, max_iterations=iterations,
-                                 time_limit=max(self.remaining(), 0.0),
+                                 time_limit=max(seconds, 0.0),
                                  initializations=(initial,) if named else ())
         t0 = time.perf_counter()
         result = solver.solve(self.counter, initial=None if named else initial)
@@ -176,9 +178,11 @@ class StrategyPlanner:
     def plan(self) -> Plan:
         o = self.options
         attempts = []
+        stage_end = self.started + o.game_time_share * o.time_limit
         for name in o.game.initializations:
-            attempts.append(self._game(self.problem.steps, o.game_iterations, name, None))
-            if attempts[-1].success or self.remaining() <= 0:
+            attempts.append(self._game(self.problem.steps, o.game_iterations, name, None,
+                                       seconds=stage_end - time.perf_counter()))
+            if attempts[-1].success or time.perf_counter() >= stage_end:
                 break
         first = max(attempts, key=lambda a: (a.success, _validation_rank(a)))
         result, fallback = first, None
