@@ -78,7 +78,10 @@ class ArmChannel:
         arm = self.adapter.arm
         self.state_pub = zenoh_session.declare_state_publisher(session, cell, arm)
         self.stats_pub = zenoh_session.declare_stats_publisher(session, cell, arm)
-        self.subscriber = session.declare_subscriber(protocol.cmd_key(cell, arm), self._on_sample)
+        # run on Zenoh's receive thread (no hand-over to a Python thread): the receive stamp is
+        # taken as soon as the GIL is free (the loop holds it at most a switch interval)
+        self.subscriber = session.declare_subscriber(protocol.cmd_key(cell, arm),
+                                                     zenoh_session.direct_callback(self._on_sample))
         self.token = zenoh_session.declare_alive_token(session, cell, arm)
 
     def undeclare(self) -> None:
@@ -130,7 +133,8 @@ class AdapterNode:
     """The control loop around a set of adapters (and optionally the PyBullet cell they share)."""
 
     def __init__(self, cell: str, adapters: Sequence[Adapter], session, *, rate_hz: float = 500.0,
-                 state_every: int = 1, stats_rate_hz: float = 10.0, pybullet_cell=None):
+                 state_every: int = 1, stats_rate_hz: float = 10.0, pybullet_cell=None,
+                 io_priority: int = 0):
         self.cell = protocol.validate_name(cell, "cell")
         self.adapters = list(adapters)
         self.session = session
@@ -146,6 +150,9 @@ class AdapterNode:
         self._window = (time.perf_counter(), 0, 0)  # time, cycles, physics steps
         self.loop_rate_hz = 0.0
         self.physics_rate_hz = 0.0
+        # SCHED_FIFO priority for Zenoh's tx/rx threads (0: leave them), applied once they run
+        self.io_priority = int(io_priority)
+        self._io_threads: list[int] = []
 
     def start(self) -> None:
         for ch in self.channels:
@@ -179,6 +186,8 @@ class AdapterNode:
         publish_stats = self.stats_every and self.stats.cycles % self.stats_every == 0
         if publish_stats:
             self._update_rates()
+            if self.io_priority > 0 and not self._io_threads:  # tx/rx start with the first link
+                self._io_threads = zenoh_session.realtime_io_threads(self.io_priority)
         for ch in self.channels:
             report = ch.adapter.read_state()
             if publish_state:
@@ -292,6 +301,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rtde-module", help=argparse.SUPPRESS)  # tests: module with the RTDE classes
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="run the control loop thread SCHED_FIFO at this priority (1-99; 0: off)")
+    ap.add_argument("--io-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of Zenoh's tx/rx threads, above the loop's so a "
+                         "command is stamped on arrival, not after the physics step "
+                         "(default: --rt-priority + 5 when that is set; 0: off)")
     ap.add_argument("--duration", type=float, help="exit after this many seconds (tests)")
     ap.add_argument("--log-level", default="INFO")
     return ap
@@ -427,13 +440,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         _release(adapters, pybullet_cell)
         return EXIT_ERROR
 
+    io_priority = args.io_priority if args.io_priority is not None else (
+        min(args.rt_priority + 5, 99) if args.rt_priority > 0 else 0)
     node = AdapterNode(cell_name, adapters, session, rate_hz=args.rate, state_every=state_every,
-                       stats_rate_hz=args.stats_rate, pybullet_cell=pybullet_cell)
+                       stats_rate_hz=args.stats_rate, pybullet_cell=pybullet_cell,
+                       io_priority=io_priority)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
-    # Zenoh's callback threads decode the commands: they must get the GIL within 0.5 ms, not
-    # CPython's default 5 ms switch interval, or every command waits behind a loop iteration.
-    sys.setswitchinterval(5e-4)
+    # Commands are decoded on Zenoh's receive thread, which has to take the GIL from the loop
+    # (a cycle holds it ~0.5 ms: physics, adapters, reports). With a 0.1 ms switch interval
+    # (CPython's default is 5 ms) the loop hands it over at its next bytecode boundary.
+    sys.setswitchinterval(1e-4)
     if args.rt_priority > 0:  # the loop thread only (zenoh's threads are already running)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))

@@ -18,6 +18,7 @@ not get the CPU within 1 ms (``wait_before_drop``), as happens on a loaded 2-CPU
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
 import time
@@ -180,6 +181,55 @@ def declare_alive_subscriber(session: zenoh.Session, cell: str,
         callback(arm, sample.kind != zenoh.SampleKind.DELETE, t)
     return session.liveliness().declare_subscriber(
         protocol.cell_wildcard(cell, "alive"), on_sample, history=history)
+
+
+def declare_state_channel(session: zenoh.Session, cell: str, arm: str | None,
+                          capacity: int = 4096):
+    """Executor side: state samples of one arm (or every arm with ``arm=None``) into a ring
+    channel (the oldest dropped when full), polled with ``try_recv()`` by the control loop.
+
+    No Python callback: with a callback, a Zenoh thread takes the GIL for every report
+    (1000/s for two arms) and, when the scheduler preempts it holding the GIL, the
+    SCHED_FIFO loop waits for it (measured: ticks 1-13 ms late on a loaded 2-CPU machine)."""
+    key_expr = protocol.cell_wildcard(cell, "state") if arm is None else protocol.state_key(cell, arm)
+    return session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+
+
+def direct_callback(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """``callback`` run on the Zenoh receive thread itself (``indirect=False``), not handed to
+    a Python thread through a queue: one thread wake-up less between arrival and callback."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
+# Zenoh's runtime threads (tokio workers, parked when idle): transmit, receive, link
+# management, application tasks, accept
+IO_THREAD_PREFIXES = ("tx-", "rx-", "net-", "app-", "acc-")
+
+
+def realtime_io_threads(priority: int, prefixes: Sequence[str] = IO_THREAD_PREFIXES) -> list[int]:
+    """Make this process's Zenoh runtime threads SCHED_FIFO at ``priority``.
+
+    Zenoh names its runtime threads ``tx-N``, ``rx-N``, ``net-N``, ...; ``tx``/``rx`` exist
+    once a link is open. Under CFS on a loaded machine they wait milliseconds for a CPU after
+    a ``put`` or a packet, which is most of the command latency's tail. Returns the thread
+    ids changed (none when not permitted, not Linux, or no such thread yet)."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return []
+    changed = []
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return []
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if name.startswith(tuple(prefixes)):
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+                changed.append(int(tid))
+        except (OSError, ValueError):  # thread gone, or not permitted
+            continue
+    return changed
 
 
 def declare_payload_subscriber(session: zenoh.Session, key_expr: str,

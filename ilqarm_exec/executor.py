@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import gc
 import os
+import struct
 import sys
 import threading
 import time
@@ -23,12 +24,13 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
+import zenoh
 
 from hw_adapters import protocol, zenoh_session
 from hw_adapters.protocol import (AdapterStatus, ControlCode, ControlRequest, JointCommand,
                                   JointStateReport, ProtocolError)
 from planner.plan import Plan
-from planner.robot import ArmLimits
+from planner.robot import DOF, ArmLimits
 
 from .check import CheckReport, PlanRejected, check_start, retime as retime_plan
 from .interpolate import PlanInterpolator, final_approach, stop_trajectory
@@ -120,6 +122,73 @@ class ExecutionObserver(Protocol):
     # report the executor acts on (the start check, and the report of a rejected plan)
 
 
+STATE_QUEUE = 4096  # state reports kept between two drains (the oldest dropped beyond)
+
+
+class CommandFrames:
+    """JointCommand wire messages of every arm, built by patching per-arm templates.
+
+    The header and the arm's name are encoded once by ``JointCommand.encode`` (so validated);
+    a tick then writes only ``seq``, ``stamp_ns`` and the 18 floats (q, qd, qdd, already
+    little-endian doubles in a ``CommandTable``): ~1 us per arm instead of ~10 us for building
+    and validating a ``JointCommand``. The bytes are identical (tests compare them)."""
+
+    _SEQ_STAMP = struct.Struct("<Qq")
+    _SEQ_OFFSET = protocol.HEADER.size + protocol.NAME_BYTES
+    _VALUES_OFFSET = _SEQ_OFFSET + _SEQ_STAMP.size
+    VALUES_BYTES = 3 * DOF * 8
+
+    def __init__(self, arm_names: Sequence[str]):
+        zero = (0.0,) * DOF
+        self._buffers = [bytearray(JointCommand(a, 0, 0, zero).encode()) for a in arm_names]
+        if JointCommand.LAYOUT.size != self._VALUES_OFFSET - protocol.HEADER.size + self.VALUES_BYTES:
+            raise RuntimeError("JointCommand layout changed: update CommandFrames")
+
+    def frame(self, a: int, seq: int, stamp_ns: int, values) -> bytes:
+        """Arm ``a``'s message; ``values``: 144 bytes of q, qd, qdd (little-endian f64)."""
+        buf = self._buffers[a]
+        self._SEQ_STAMP.pack_into(buf, self._SEQ_OFFSET, seq, stamp_ns)
+        buf[self._VALUES_OFFSET:] = values
+        return bytes(buf)
+
+
+class CommandTable:
+    """Every command of a stream computed before the first one is sent: the plan's Ruckig
+    interpolation on the control grid, then the final approach onto the goal, as one
+    (ticks, arms, 3, 6) little-endian float64 array (q, qd, qdd per arm), so a tick is only
+    "encode + put". Tick i commands t = i / rate; after the last row the arms hold it."""
+
+    def __init__(self, interp: PlanInterpolator, goal_q: np.ndarray, limits, names: Sequence[str]):
+        period = interp.period
+        n_plan = 0
+        while n_plan * period < interp.duration:  # the plan's ticks: t < duration
+            n_plan += 1
+        self.approach = final_approach(*interp.sample(interp.duration), goal_q, limits, names)
+        n_approach = 0
+        while (n_approach - 1) * period < self.approach.duration:  # through the first t >= end
+            n_approach += 1
+        rows = np.empty((n_plan + n_approach, len(names), 3, DOF), dtype="<f8")
+        for i in range(n_plan):
+            rows[i, :, 0], rows[i, :, 1], rows[i, :, 2] = interp.sample(i * period)
+        for j in range(n_approach):
+            rows[n_plan + j, :, 0], rows[n_plan + j, :, 1], rows[n_plan + j, :, 2] = \
+                self.approach.sample(j * period)
+        if not np.all(np.isfinite(rows)):
+            raise ValueError("the interpolated commands contain NaN or infinite values")
+        self.rows = rows
+        self.approach_start = n_plan  # first tick of the final approach
+        self._bytes = memoryview(rows).cast("B")
+        self._row_bytes = len(names) * CommandFrames.VALUES_BYTES
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def values(self, i: int, a: int) -> memoryview:
+        """The wire bytes of arm ``a``'s q, qd, qdd at tick ``i``."""
+        start = i * self._row_bytes + a * CommandFrames.VALUES_BYTES
+        return self._bytes[start:start + CommandFrames.VALUES_BYTES]
+
+
 class CellLink:
     """The executor's end of the wire: command publishers, state and liveliness subscribers."""
 
@@ -136,27 +205,29 @@ class CellLink:
         self.received = protocol.ReceiveStats()
         self.latencies_ns: deque[int] = deque(maxlen=200_000)
         self._last_cmd_seq: dict[str, int] = {}
-        self._inbox: deque[tuple[bytes, int]] = deque(maxlen=4096)  # raw state reports
         self.seq = 0
+        self.frames = CommandFrames(self.arm_names)
         self.publishers = {a: zenoh_session.declare_command_publisher(session, cell, a)
                            for a in self.arm_names}
+        self._puts = [self.publishers[a].put for a in self.arm_names]
         # RESET / HOLD / STOP must never be dropped (a lost HOLD faults the watchdog)
         self.control_publishers = {a: zenoh_session.declare_control_publisher(session, cell, a)
                                    for a in self.arm_names}
-        self._state_sub = zenoh_session.declare_state_subscriber(session, cell, None, self._on_state)
+        # polled by whoever reads the states (the control loop while streaming): no Python
+        # callback thread competes with the loop for the GIL
+        self._state_sub = zenoh_session.declare_state_channel(session, cell, None, STATE_QUEUE)
         self._alive_sub = zenoh_session.declare_alive_subscriber(session, cell, self._on_alive)
 
-    # callbacks run on Zenoh's threads: keep them short (they hold the GIL the control loop needs)
-    def _on_state(self, payload: bytes, recv_ns: int, key: str) -> None:
-        self._inbox.append((payload, recv_ns))
-
     def _drain(self) -> None:
-        """Decode the state reports received since the last call (on the caller's thread)."""
-        inbox = self._inbox
-        while inbox:
-            payload, recv_ns = inbox.popleft()
+        """Decode the state reports received since the last call (on the caller's thread);
+        their receipt time is this call's (at most one control period after arrival)."""
+        try_recv = self._state_sub.try_recv
+        recv_ns = time.monotonic_ns()
+        while (sample := try_recv()) is not None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                continue
             try:
-                report = protocol.decode_as(payload, JointStateReport)
+                report = protocol.decode_as(sample.payload.to_bytes(), JointStateReport)
             except ProtocolError as exc:
                 self.received.drop(exc.reason, str(exc))
                 continue
@@ -207,11 +278,30 @@ class CellLink:
 
     def send(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> int:
         """Publish every arm's command for the same instant; returns the stamp (monotonic ns)."""
+        row = np.empty((len(self.arm_names), 3, DOF), dtype="<f8")
+        row[:, 0], row[:, 1], row[:, 2] = q, qd, qdd
+        if not np.all(np.isfinite(row)):
+            raise ValueError("command contains NaN or infinite values")
+        data = memoryview(row).cast("B")
+        n = CommandFrames.VALUES_BYTES
+        return self.send_values([data[a * n:(a + 1) * n] for a in range(len(self.arm_names))])
+
+    def send_row(self, table: CommandTable, i: int) -> int:
+        """Publish tick ``i`` of ``table`` for every arm; returns the stamp (monotonic ns)."""
         self.seq += 1
+        seq, frame, values = self.seq, self.frames.frame, table.values
+        stamp = time.monotonic_ns()  # taken just before the puts: the latency starts here
+        for a, put in enumerate(self._puts):
+            put(frame(a, seq, stamp, values(i, a)))
+        return stamp
+
+    def send_values(self, values: Sequence) -> int:
+        """Publish one 144-byte q, qd, qdd block per arm; returns the stamp (monotonic ns)."""
+        self.seq += 1
+        seq, frame = self.seq, self.frames.frame
         stamp = time.monotonic_ns()
-        for a, arm in enumerate(self.arm_names):
-            msg = JointCommand(arm, self.seq, stamp, q[a], qd[a], qdd[a])
-            self.publishers[arm].put(msg.encode())
+        for a, put in enumerate(self._puts):
+            put(frame(a, seq, stamp, values[a]))
         return stamp
 
     def control(self, code: ControlCode, arms: Sequence[str] | None = None) -> None:
@@ -356,17 +446,22 @@ class Executor:
 
     def _stream(self, plan: Plan, interp: PlanInterpolator, goal_q: np.ndarray,
                 result: ExecutionResult) -> ExecutionResult:
-        # Real-time hygiene for the control loop: SCHED_FIFO where permitted, Zenoh's callback
-        # threads handing the GIL back within 0.5 ms (CPython's default switch interval is
-        # 5 ms), and no garbage-collection pause inside a period.
+        # every command of the stream, computed before the first one goes out
+        table = CommandTable(interp, goal_q, self.limits, self.link.arm_names)
+        # Real-time hygiene for the control loop: SCHED_FIFO where permitted (and Zenoh's
+        # transmit / receive threads, so a put is on the wire without waiting for a CPU),
+        # other threads handing the GIL back within 0.5 ms (CPython's default switch interval
+        # is 5 ms), and no garbage-collection pause inside a period.
         switch = sys.getswitchinterval()
         sys.setswitchinterval(5e-4)
         policy = _realtime_priority(self.config.realtime_priority)
+        if policy is not None:
+            zenoh_session.realtime_io_threads(self.config.realtime_priority)
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.disable()
         try:
-            return self._loop(plan, interp, goal_q, result)
+            return self._loop(plan, interp, table, goal_q, result)
         finally:
             sys.setswitchinterval(switch)
             if gc_was_enabled:
@@ -374,19 +469,19 @@ class Executor:
             if policy is not None:
                 _restore_priority(policy)
 
-    def _loop(self, plan: Plan, interp: PlanInterpolator, goal_q: np.ndarray,
-              result: ExecutionResult) -> ExecutionResult:
+    def _loop(self, plan: Plan, interp: PlanInterpolator, table: CommandTable,
+              goal_q: np.ndarray, result: ExecutionResult) -> ExecutionResult:
         cfg, link = self.config, self.link
         names = link.arm_names
         n = len(names)
         period = 1.0 / cfg.rate_hz
         timeout_ns = int(cfg.state_timeout * 1e9)
         track = np.zeros(n)
-        lateness: list[float] = []
+        lateness = np.zeros(len(table) + int(cfg.goal_time_tolerance * cfg.rate_hz) + 16)
+        rows, last_row = table.rows, len(table) - 1
         phase, phase_t0, traj = "plan", 0.0, None
         abort_reason = ""
         settle_deadline = None
-        cmd = interp.sample(0.0)
         self._event(result, "start", f"{plan.problem}: {interp.duration:.2f} s at {cfg.rate_hz:g} Hz")
         t0 = time.perf_counter() + cfg.start_delay
         t0_ns = time.monotonic_ns() + int(cfg.start_delay * 1e9)
@@ -400,21 +495,24 @@ class Executor:
                 result.deadline_misses += skipped
                 i += skipped
                 late -= skipped * period
-            lateness.append(late)
+            if result.ticks >= len(lateness):
+                lateness = np.concatenate([lateness, np.zeros(len(lateness))])
+            lateness[result.ticks] = late
             t = i * period
-            # --- what to command at t
-            if phase == "plan":
-                if t < interp.duration:
-                    cmd = interp.sample(t)
-                else:
-                    phase, phase_t0 = "approach", t
-                    traj = final_approach(*interp.sample(interp.duration), goal_q, self.limits, names)
-                    self._event(result, "approach", f"{traj.duration:.3f} s onto the goal")
+            # --- command for t: a row of the table, or the synchronized stop
             finished = False
-            if phase in ("approach", "stopping"):
-                cmd = traj.sample(t - phase_t0)  # clamped: at the end, the final state at rest
+            if phase == "stopping":
+                cmd = traj.sample(t - phase_t0)  # clamped: at the end, at rest
                 finished = t - phase_t0 >= traj.duration
-            link.send(*cmd)
+                link.send(*cmd)
+            else:
+                k = min(i, last_row)  # past the table (settling): hold the final state
+                link.send_row(table, k)
+                cmd = (rows[k, :, 0], rows[k, :, 1], rows[k, :, 2])
+                if phase == "plan" and k >= table.approach_start:
+                    phase, phase_t0 = "approach", table.approach_start * period
+                    self._event(result, "approach", f"{table.approach.duration:.3f} s onto the goal")
+                finished = phase == "approach" and k == last_row
             if self.observer is not None:
                 self.observer.on_command(time.monotonic_ns(), phase, *cmd)
             result.ticks += 1
@@ -475,7 +573,7 @@ class Executor:
         q_meas = np.array([states[arm][0].q for arm in names])
         result.final_error = np.max(np.abs(q_meas - goal_q), axis=1).tolist()
         result.max_tracking_error = track.tolist()
-        lat = np.array(lateness)
+        lat = lateness[:max(result.ticks, 1)]
         result.lateness_p50_ms = float(np.percentile(lat, 50) * 1e3)
         result.lateness_p99_ms = float(np.percentile(lat, 99) * 1e3)
         result.latency_p50_ms, result.latency_p99_ms = link.latency_percentiles_ms()
