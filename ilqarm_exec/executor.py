@@ -455,8 +455,8 @@ class Executor:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(5e-4)
         policy = _realtime_priority(self.config.realtime_priority)
-        if policy is not None:
-            zenoh_session.realtime_io_threads(self.config.realtime_priority)
+        if policy is not None:  # one below the loop: they preempt everything but the loop
+            zenoh_session.realtime_io_threads(max(self.config.realtime_priority - 1, 1))
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.disable()
