@@ -12,6 +12,9 @@ and AdapterStats on ``.../stats`` (default 10 Hz).
 
 One loop, one thread, paced on ``time.perf_counter`` (absolute deadlines, ``time.sleep`` until
 the next one; if it falls more than 5 periods behind it re-synchronizes instead of bursting).
+Commands are decoded and stamped on Zenoh's receive thread (``--io-priority``: SCHED_FIFO above
+the loop's ``--rt-priority``, so a command is taken in while the loop steps the physics; the
+loop hands the GIL over within the 0.1 ms switch interval).
 Per cycle: apply the commands received since the last cycle (in order, the newest wins),
 ``update`` every adapter (faults, watchdog, setpoint), step the PyBullet world one control
 period (``--backend pybullet``), publish the states.
@@ -152,7 +155,8 @@ class AdapterNode:
         self.physics_rate_hz = 0.0
         # SCHED_FIFO priority for Zenoh's tx/rx threads (0: leave them), applied once they run
         self.io_priority = int(io_priority)
-        self._io_threads: list[int] = []
+        self._io_threads: zenoh_session.ThreadPolicies = {}
+        self._io_ready = False  # the receive threads run SCHED_FIFO
 
     def start(self) -> None:
         for ch in self.channels:
@@ -186,8 +190,8 @@ class AdapterNode:
         publish_stats = self.stats_every and self.stats.cycles % self.stats_every == 0
         if publish_stats:
             self._update_rates()
-            if self.io_priority > 0 and not self._io_threads:  # tx/rx start with the first link
-                self._io_threads = zenoh_session.realtime_io_threads(self.io_priority)
+            if self.io_priority > 0 and not self._io_ready:
+                self._raise_io_threads()
         for ch in self.channels:
             report = ch.adapter.read_state()
             if publish_state:
@@ -201,6 +205,16 @@ class AdapterNode:
                 log.info("%s: %s%s", ch.adapter.arm, report.status.name,
                          f" {report.fault.name}: {report.message}" if report.fault else
                          (f" ({report.message})" if report.message else ""))
+
+    def _raise_io_threads(self) -> None:
+        # Zenoh's rx/tx threads start with the first link (the executor may come later):
+        # retried at the stats rate until the receive threads are real-time
+        for tid, previous in zenoh_session.realtime_io_threads(self.io_priority).items():
+            self._io_threads.setdefault(tid, previous)
+        self._io_ready = any(name.startswith("rx-") for name, *_ in self._io_threads.values())
+        if self._io_ready:
+            log.info("zenoh threads %s: SCHED_FIFO priority %d",
+                     ",".join(sorted(name for name, *_ in self._io_threads.values())), self.io_priority)
 
     def _update_rates(self) -> None:
         t0, c0, s0 = self._window
@@ -302,9 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="run the control loop thread SCHED_FIFO at this priority (1-99; 0: off)")
     ap.add_argument("--io-priority", type=int, default=None,
-                    help="SCHED_FIFO priority of Zenoh's tx/rx threads, above the loop's so a "
-                         "command is stamped on arrival, not after the physics step "
-                         "(default: --rt-priority + 5 when that is set; 0: off)")
+                    help="SCHED_FIFO priority of Zenoh's runtime threads (receive, transmit, "
+                         "...), above the loop's so a command is taken in on arrival, not after "
+                         "the physics step (default: --rt-priority + 5 when that is set; 0: off)")
     ap.add_argument("--duration", type=float, help="exit after this many seconds (tests)")
     ap.add_argument("--log-level", default="INFO")
     return ap

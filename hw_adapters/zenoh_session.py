@@ -206,30 +206,44 @@ def direct_callback(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.
 IO_THREAD_PREFIXES = ("tx-", "rx-", "net-", "app-", "acc-")
 
 
-def realtime_io_threads(priority: int, prefixes: Sequence[str] = IO_THREAD_PREFIXES) -> list[int]:
+ThreadPolicies = dict[int, tuple[str, int, int]]  # thread id -> (name, policy, priority)
+
+
+def realtime_io_threads(priority: int, prefixes: Sequence[str] = IO_THREAD_PREFIXES) -> ThreadPolicies:
     """Make this process's Zenoh runtime threads SCHED_FIFO at ``priority``.
 
     Zenoh names its runtime threads ``tx-N``, ``rx-N``, ``net-N``, ...; ``tx``/``rx`` exist
     once a link is open. Under CFS on a loaded machine they wait milliseconds for a CPU after
-    a ``put`` or a packet, which is most of the command latency's tail. Returns the thread
-    ids changed (none when not permitted, not Linux, or no such thread yet)."""
+    a ``put`` or a packet, which is most of the command latency's tail. Returns each changed
+    thread's name and previous (policy, priority), for ``restore_threads``; empty when not
+    permitted, not Linux, or no such thread yet."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
-        return []
-    changed = []
+        return {}
     try:
         tids = os.listdir("/proc/self/task")
     except OSError:
-        return []
-    for tid in tids:
+        return {}
+    changed: ThreadPolicies = {}
+    for tid in map(int, tids):
         try:
             with open(f"/proc/self/task/{tid}/comm") as f:
                 name = f.read().strip()
             if name.startswith(tuple(prefixes)):
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
-                changed.append(int(tid))
-        except (OSError, ValueError):  # thread gone, or not permitted
+                previous = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                changed[tid] = (name, *previous)
+        except OSError:  # thread gone, or not permitted
             continue
     return changed
+
+
+def restore_threads(previous: ThreadPolicies) -> None:
+    """Undo ``realtime_io_threads`` (threads that have exited are skipped)."""
+    for tid, (_name, policy, priority) in previous.items():
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+        except OSError:
+            continue
 
 
 def declare_payload_subscriber(session: zenoh.Session, key_expr: str,

@@ -455,8 +455,9 @@ class Executor:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(5e-4)
         policy = _realtime_priority(self.config.realtime_priority)
+        io_threads: zenoh_session.ThreadPolicies = {}
         if policy is not None:  # one below the loop: they preempt everything but the loop
-            zenoh_session.realtime_io_threads(max(self.config.realtime_priority - 1, 1))
+            io_threads = zenoh_session.realtime_io_threads(max(self.config.realtime_priority - 1, 1))
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.disable()
@@ -468,6 +469,7 @@ class Executor:
                 gc.enable()
             if policy is not None:
                 _restore_priority(policy)
+            zenoh_session.restore_threads(io_threads)
 
     def _loop(self, plan: Plan, interp: PlanInterpolator, table: CommandTable,
               goal_q: np.ndarray, result: ExecutionResult) -> ExecutionResult:
