@@ -64,7 +64,7 @@ class StrategyOptions:
     warm_starts: int = 1  # sampling paths tried (seeds 0, 1, ...)
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
     time_limit: float = 120.0  # s, all stages together (set-up included)
-    guide: bool = True  # grow the sampling trees along the game's best (failed) trajectory first
+    guide: bool = True  # grow the sampling trees along the game's failed trajectories first
 
 
 @dataclass
