@@ -40,7 +40,8 @@ def add_serve(subparsers) -> None:
                     "127.0.0.1 unless the service config authenticates peers (docs/remote.md).")
     p.add_argument("--cell", type=Path, default=None, help="cell file (default configs/cells/dual_ur5e.toml)")
     p.add_argument("--problem", type=Path, default=None,
-                   help="embedded cell only: the arms start at this problem's start states")
+                   help="embedded cell only: the arms start at this problem's start states "
+                        "(default: with the default cell, the default problem's)")
     p.add_argument("--no-sim", action="store_true",
                    help="use adapters that are already running (they connect to --port)")
     p.add_argument("--service-config", type=Path, default=None,
@@ -67,7 +68,7 @@ def cmd_serve(args) -> int:
 
     from hw_adapters import zenoh_session
     from planner.scenarios import load_cell
-    from .motion import DEFAULT_CELL, embedded_cell
+    from .motion import DEFAULT_CELL, DEFAULT_PROBLEM, embedded_cell
     from .service import (SERVICE_CONFIG, SecurityError, Service, ServiceSettings,
                           load_zenoh_config, require_authenticated_listen, service_key, status_key)
 
@@ -106,7 +107,10 @@ def cmd_serve(args) -> int:
                 return EXIT_ERROR
             sim = None
             if not args.no_sim:
-                sim = stack.enter_context(embedded_cell(problem=args.problem, cell=cell_path,
+                # The default cell starts where the default problem does, so that
+                # `ilqarm remote run` (default problem) works on a fresh service, as `ilqarm run` does.
+                problem = args.problem or (DEFAULT_PROBLEM if args.cell is None else None)
+                sim = stack.enter_context(embedded_cell(problem=problem, cell=cell_path,
                                                         cell_name=cell.name, port=cell_port))
             service = Service(settings, service_session, cell_session)
             stack.callback(print, "service closed", flush=True)
