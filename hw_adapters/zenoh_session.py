@@ -13,6 +13,11 @@ setpoints) with congestion control BLOCK: they are never dropped. Stats: DATA pr
 The configs raise the real-time TX queue from 2 to 16 batches (each express message is one
 batch): with the default, a burst of a few messages is dropped whenever the sending thread does
 not get the CPU within 1 ms (``wait_before_drop``), as happens on a loaded 2-CPU machine.
+
+Real-time helpers: ``realtime_io_threads`` makes Zenoh's runtime threads SCHED_FIFO (the
+executor puts them one below its loop, the adapter node above its loop), ``declare_state_channel``
+hands state reports to a polling loop without a Python callback thread, and ``direct_callback``
+runs a callback on Zenoh's receive thread itself.
 """
 
 from __future__ import annotations
@@ -188,9 +193,10 @@ def declare_state_channel(session: zenoh.Session, cell: str, arm: str | None,
     """Executor side: state samples of one arm (or every arm with ``arm=None``) into a ring
     channel (the oldest dropped when full), polled with ``try_recv()`` by the control loop.
 
-    No Python callback: with a callback, a Zenoh thread takes the GIL for every report
-    (1000/s for two arms) and, when the scheduler preempts it holding the GIL, the
-    SCHED_FIFO loop waits for it (measured: ticks 1-13 ms late on a loaded 2-CPU machine)."""
+    No Python callback: with one, a SCHED_OTHER Python thread takes the GIL for every report
+    (1000/s for two arms), and whenever the scheduler preempts it holding the GIL the
+    SCHED_FIFO control loop waits for it; polled, the loop is the only Python thread that
+    touches the reports."""
     key_expr = protocol.cell_wildcard(cell, "state") if arm is None else protocol.state_key(cell, arm)
     return session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
 

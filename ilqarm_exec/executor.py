@@ -1,7 +1,10 @@
 """Streams a checked plan to the cell's adapters over Zenoh on one clock, and stops safely.
 
-One loop at the control rate (500 Hz by default) samples the plan's Ruckig interpolation of
-every arm for the same instant and publishes all arms' commands together. Each tick it checks
+Before the first command, the whole stream is computed (``CommandTable``: the plan's Ruckig
+interpolation of every arm on the control grid, then the final approach). One loop at the
+control rate (500 Hz by default) then publishes all arms' rows for the same instant together
+(patched wire templates, the stamp taken just before the puts) and drains the state reports
+that arrived since the last tick (a Zenoh ring channel: no callback thread). Each tick it checks
 the monitors: path tolerance (commanded vs measured, per joint), a fault reported by any
 adapter, an adapter's liveliness token disappearing or its state stream going silent, and
 cancellation (SIGINT or ``cancel()``). On any of them every arm gets a synchronized
@@ -178,15 +181,16 @@ class CommandTable:
         self.rows = rows
         self.approach_start = n_plan  # first tick of the final approach
         self._bytes = memoryview(rows).cast("B")
-        self._row_bytes = len(names) * CommandFrames.VALUES_BYTES
+        self._arms = len(names)
+        self._row_bytes = self._arms * CommandFrames.VALUES_BYTES
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def values(self, i: int, a: int) -> memoryview:
-        """The wire bytes of arm ``a``'s q, qd, qdd at tick ``i``."""
-        start = i * self._row_bytes + a * CommandFrames.VALUES_BYTES
-        return self._bytes[start:start + CommandFrames.VALUES_BYTES]
+    def values(self, i: int) -> list[memoryview]:
+        """Per arm, the wire bytes of its q, qd, qdd at tick ``i`` (views, no copy)."""
+        n, start = CommandFrames.VALUES_BYTES, i * self._row_bytes
+        return [self._bytes[start + a * n:start + (a + 1) * n] for a in range(self._arms)]
 
 
 class CellLink:
@@ -206,6 +210,7 @@ class CellLink:
         self.latencies_ns: deque[int] = deque(maxlen=200_000)
         self._last_cmd_seq: dict[str, int] = {}
         self.seq = 0
+        self.loop_thread: int | None = None  # ident of the thread streaming (it drains the states)
         self.frames = CommandFrames(self.arm_names)
         self.publishers = {a: zenoh_session.declare_command_publisher(session, cell, a)
                            for a in self.arm_names}
@@ -253,6 +258,12 @@ class CellLink:
 
     # executor side
     def states(self) -> dict[str, tuple[JointStateReport, int]]:
+        """The latest report of every arm (and when it was taken in)."""
+        owner = self.loop_thread
+        if owner is not None and owner != threading.get_ident():
+            # a control loop is streaming and drains every period: another thread (a status
+            # query) reads the latest reports without the lock, so it never makes the loop wait
+            return dict(self.latest)
         with self._lock:
             self._drain()
             return dict(self.latest)
@@ -286,20 +297,12 @@ class CellLink:
         n = CommandFrames.VALUES_BYTES
         return self.send_values([data[a * n:(a + 1) * n] for a in range(len(self.arm_names))])
 
-    def send_row(self, table: CommandTable, i: int) -> int:
-        """Publish tick ``i`` of ``table`` for every arm; returns the stamp (monotonic ns)."""
-        self.seq += 1
-        seq, frame, values = self.seq, self.frames.frame, table.values
-        stamp = time.monotonic_ns()  # taken just before the puts: the latency starts here
-        for a, put in enumerate(self._puts):
-            put(frame(a, seq, stamp, values(i, a)))
-        return stamp
-
     def send_values(self, values: Sequence) -> int:
-        """Publish one 144-byte q, qd, qdd block per arm; returns the stamp (monotonic ns)."""
+        """Publish one 144-byte q, qd, qdd block per arm (e.g. ``CommandTable.values(i)``) for
+        the same instant; returns the stamp (monotonic ns)."""
         self.seq += 1
         seq, frame = self.seq, self.frames.frame
-        stamp = time.monotonic_ns()
+        stamp = time.monotonic_ns()  # taken just before the puts: the latency starts here
         for a, put in enumerate(self._puts):
             put(frame(a, seq, stamp, values[a]))
         return stamp
@@ -461,9 +464,11 @@ class Executor:
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.disable()
+        self.link.loop_thread = threading.get_ident()
         try:
             return self._loop(plan, interp, table, goal_q, result)
         finally:
+            self.link.loop_thread = None
             sys.setswitchinterval(switch)
             if gc_was_enabled:
                 gc.enable()
@@ -479,7 +484,7 @@ class Executor:
         period = 1.0 / cfg.rate_hz
         timeout_ns = int(cfg.state_timeout * 1e9)
         track = np.zeros(n)
-        lateness = np.zeros(len(table) + int(cfg.goal_time_tolerance * cfg.rate_hz) + 16)
+        lateness: list[float] = []
         rows, last_row = table.rows, len(table) - 1
         phase, phase_t0, traj = "plan", 0.0, None
         abort_reason = ""
@@ -497,9 +502,7 @@ class Executor:
                 result.deadline_misses += skipped
                 i += skipped
                 late -= skipped * period
-            if result.ticks >= len(lateness):
-                lateness = np.concatenate([lateness, np.zeros(len(lateness))])
-            lateness[result.ticks] = late
+            lateness.append(late)
             t = i * period
             # --- command for t: a row of the table, or the synchronized stop
             finished = False
@@ -509,10 +512,10 @@ class Executor:
                 link.send(*cmd)
             else:
                 k = min(i, last_row)  # past the table (settling): hold the final state
-                link.send_row(table, k)
+                link.send_values(table.values(k))
                 cmd = (rows[k, :, 0], rows[k, :, 1], rows[k, :, 2])
                 if phase == "plan" and k >= table.approach_start:
-                    phase, phase_t0 = "approach", table.approach_start * period
+                    phase = "approach"
                     self._event(result, "approach", f"{table.approach.duration:.3f} s onto the goal")
                 finished = phase == "approach" and k == last_row
             if self.observer is not None:
@@ -575,7 +578,7 @@ class Executor:
         q_meas = np.array([states[arm][0].q for arm in names])
         result.final_error = np.max(np.abs(q_meas - goal_q), axis=1).tolist()
         result.max_tracking_error = track.tolist()
-        lat = lateness[:max(result.ticks, 1)]
+        lat = np.array(lateness)
         result.lateness_p50_ms = float(np.percentile(lat, 50) * 1e3)
         result.lateness_p99_ms = float(np.percentile(lat, 99) * 1e3)
         result.latency_p50_ms, result.latency_p99_ms = link.latency_percentiles_ms()

@@ -284,6 +284,47 @@ def test_sigkill_is_seen_as_liveliness_loss_quickly(executor):
         stop_process(proc)
 
 
+def _thread_policies(pid: int) -> dict[str, tuple[int, int]]:
+    """Thread name -> (policy, priority) of every thread of a process."""
+    out = {}
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            out[name] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0,
+                    reason="SCHED_FIFO needs root / CAP_SYS_NICE")
+def test_node_receive_threads_real_time_above_the_loop(executor):
+    """With --rt-priority, Zenoh's receive/transmit threads run SCHED_FIFO 5 above the loop
+    (the receive thread decodes and stamps commands while the loop steps the physics)."""
+    ex = executor
+    proc = start_node(ex.port, "--arms", "a0", "--rt-priority", "10", "--log-level", "INFO")
+    try:
+        wait_for(lambda: ex.is_alive("a0") and "a0" in ex.states, 30, "a0 token and state")
+        wait_for(lambda: any(n.startswith("rx-") and p == (os.SCHED_FIFO, 15)
+                             for n, p in _thread_policies(proc.pid).items()), 5,
+                 "the node's zenoh receive threads SCHED_FIFO 15")
+        main = (os.sched_getscheduler(proc.pid), os.sched_getparam(proc.pid).sched_priority)
+        assert main == (os.SCHED_FIFO, 10)  # the loop
+        assert all(p == (os.SCHED_FIFO, 15) for n, p in _thread_policies(proc.pid).items()
+                   if n.startswith(("rx-", "tx-")))
+        # commands still go through (decoded on the receive thread) and are echoed
+        q0 = np.array(ex.states["a0"].q)
+        for k in range(20):
+            ex.pub("a0").put(JointCommand("a0", k + 1, time.monotonic_ns(), q0).encode())
+            time.sleep(0.002)
+        wait_for(lambda: ex.states["a0"].accepted == 20, 2, "20 commands accepted")
+        ex.control("a0").put(ControlRequest("a0", 1, time.monotonic_ns(), ControlCode.HOLD).encode())
+        assert "SCHED_FIFO priority 15" in node_log(proc)
+    finally:
+        stop_process(proc)
+
+
 def test_bad_arguments_exit_2():
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     run = subprocess.run([sys.executable, "-m", "hw_adapters.node", "--cell",

@@ -22,7 +22,8 @@ import pytest
 from hw_adapters import protocol as P
 from hw_adapters import zenoh_session as zs
 from hw_adapters.protocol import AdapterStatus, FaultCode
-from ilqarm_exec.executor import CellLink, Executor, ExecutorConfig
+from ilqarm_exec.executor import CellLink, CommandFrames, CommandTable, Executor, ExecutorConfig
+from ilqarm_exec.interpolate import PlanInterpolator
 from planner.plan import Plan
 from planner.problem import load_problem
 from planner.solver import plan as run_planner
@@ -121,6 +122,41 @@ def test_executes_plan_to_goal(cross, executor_session):
         link.close()
     finally:
         stop_process(node)
+
+
+def test_command_table_and_frames(cross, executor_session):
+    """The precomputed stream is the interpolation then the final approach, and the patched
+    wire templates are byte for byte ``JointCommand.encode``."""
+    problem, result = cross
+    limits = problem.robot.limits
+    interp = PlanInterpolator(result, limits, 500.0)
+    table = CommandTable(interp, result.goal, limits, result.arm_names)
+    period = 1.0 / 500.0
+    k = table.approach_start
+    assert (k - 1) * period < interp.duration <= k * period  # plan ticks: t < duration
+    for i in (0, 1, 250, k - 1):
+        q, qd, qdd = interp.sample(i * period)
+        assert np.array_equal(table.rows[i, :, 0], q) and np.array_equal(table.rows[i, :, 1], qd)
+        assert np.array_equal(table.rows[i, :, 2], qdd)
+    assert np.allclose(table.rows[k], np.stack(interp.sample(interp.duration), axis=1), atol=1e-12)
+    last = table.rows[-1]  # the final approach ends exactly on the goal, at rest
+    assert np.max(np.abs(last[:, 0] - np.asarray(result.goal))) < 1e-7
+    assert np.max(np.abs(last[:, 1:])) < 1e-9
+    assert (len(table) - k - 2) * period < table.approach.duration <= (len(table) - k - 1) * period
+    frames = CommandFrames(result.arm_names)
+    for i, a, seq in ((0, 0, 1), (777, 1, 2**40), (len(table) - 1, 1, 3)):
+        data = frames.frame(a, seq, -5 + i, table.values(i)[a])
+        arm = result.arm_names[a]
+        assert data == P.JointCommand(arm, seq, -5 + i, *table.rows[i, a]).encode()
+        assert P.decode(data) == P.JointCommand(arm, seq, -5 + i, *table.rows[i, a])
+    # the general path refuses what a receiver would refuse
+    _, session = executor_session
+    link = CellLink(session, CELL, result.arm_names)
+    bad = np.zeros((2, 6))
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError):
+        link.send(bad, np.zeros((2, 6)), np.zeros((2, 6)))
+    link.close()
 
 
 def test_sigkill_one_adapter_stops_the_other_within_50ms(cross, executor_session):
