@@ -133,8 +133,8 @@ class CommandFrames:
 
     The header and the arm's name are encoded once by ``JointCommand.encode`` (so validated);
     a tick then writes only ``seq``, ``stamp_ns`` and the 18 floats (q, qd, qdd, already
-    little-endian doubles in a ``CommandTable``): ~1 us per arm instead of ~10 us for building
-    and validating a ``JointCommand``. The bytes are identical (tests compare them)."""
+    little-endian doubles in a ``CommandTable``): 1-3 us per arm instead of 10-30 us for
+    building and validating a ``JointCommand``. The bytes are identical (tests compare them)."""
 
     _SEQ_STAMP = struct.Struct("<Qq")
     _SEQ_OFFSET = protocol.HEADER.size + protocol.NAME_BYTES
