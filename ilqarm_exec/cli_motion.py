@@ -34,6 +34,9 @@ def _add_executor_arguments(p: argparse.ArgumentParser) -> None:
                    help="largest start offset from the measured state (default 0.01)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the control loop where permitted (default 20; 0: off)")
+    p.add_argument("--spin-ms", type=float, default=None, metavar="MS",
+                   help="spin (instead of sleeping) the last MS of every control period: fewer "
+                        "late ticks on a kernel without preemption, at the cost of CPU (default 0.3)")
     p.add_argument("--port", type=int, default=None,
                    help="executor's Zenoh port on 127.0.0.1 (default: configs/zenoh/executor.json5)")
     p.add_argument("--zenoh-config", type=Path, default=None, help="executor's Zenoh config")
@@ -48,6 +51,10 @@ def _executor_config(args):
     for name in ("path_tolerance", "goal_time_tolerance", "start_tolerance"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
+    if getattr(args, "spin_ms", None) is not None:
+        if not 0 <= args.spin_ms < 1e3 / args.rate:
+            raise SystemExit(f"ilqarm: --spin-ms must be within [0, {1e3 / args.rate:g}) ms (one period)")
+        kw["spin_s"] = args.spin_ms * 1e-3
     return ExecutorConfig(**kw)
 
 

@@ -52,6 +52,10 @@ class ExecutorConfig:
     start_delay: float = 0.02  # s between the last check and the first command
     retime: bool = False  # slow a plan that fails the Ruckig check down until it passes
     realtime_priority: int = 20  # SCHED_FIFO priority of the control loop when permitted; 0: off
+    # The end of every period is spun instead of slept: a woken thread can start late on a
+    # kernel without preemption (a shared VM), a running one is not delayed. Longer costs CPU
+    # (1 ms of 2 is half a core) and saves late ticks; see BENCHMARKS.md.
+    spin_s: float = 3e-4
 
 
 @dataclass
@@ -353,11 +357,11 @@ def _restore_priority(previous) -> None:
         pass
 
 
-def _sleep_until(target: float) -> None:
+def _sleep_until(target: float, spin: float) -> None:
     # sleep most of the way, then spin: time.sleep overshoots by ~0.1 ms on Linux
     remaining = target - time.perf_counter()
-    if remaining > 4e-4:
-        time.sleep(remaining - 3e-4)
+    if remaining > spin + 1e-4:
+        time.sleep(remaining - spin)
     while time.perf_counter() < target:
         pass
 
@@ -495,7 +499,7 @@ class Executor:
         i = 0
         while True:
             target = t0 + i * period
-            _sleep_until(target)
+            _sleep_until(target, self.config.spin_s)
             late = time.perf_counter() - target
             if late > period:  # fell behind: count the missed ticks and skip to now
                 skipped = int(late // period)
