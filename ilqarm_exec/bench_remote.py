@@ -60,6 +60,21 @@ def _percentiles(values) -> str:
     return f"{np.percentile(a, 50):7.1f} {np.percentile(a, 95):7.1f} {a.max():7.1f}"
 
 
+def _writer_wait_s(reply: dict, timeout: float = 5.0) -> float | None:
+    """How long the job's recorder waited for its writer process, from the run's summary.json
+    once the recorder has closed (None: not recorded)."""
+    run_dir = (reply.get("result") or {}).get("run_dir")
+    if not run_dir:
+        return None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            return json.loads((Path(run_dir) / "summary.json").read_text())["recorder"]["writer_start_s"]
+        except (OSError, ValueError, KeyError):  # not closed yet (or being replaced)
+            time.sleep(0.05)
+    return None
+
+
 def bench_latency(runs: int = 10, record: bool = True, service_port: int | None = None,
                   cell_port: int | None = None) -> int:
     from .cli import machine_info
@@ -109,7 +124,7 @@ def bench_latency(runs: int = 10, record: bool = True, service_port: int | None 
             arm["start"], arm["goal"] = arm["goal"], arm["start"]
         back["name"] = "cross_back"
         plan_ids = [client.plan(text)["plan_id"], client.plan(back)["plan_id"]]
-        rows = []
+        rows, writer_waits = [], []
         for k in range(runs):
             time.sleep(0.3)
             reports, n = tap.since(0)
@@ -135,8 +150,12 @@ def bench_latency(runs: int = 10, record: bool = True, service_port: int | None 
                 print(f"run {k + 1}: no motion seen or not succeeded ({outcome}); reply {reply}", file=sys.stderr)
                 return 5
             rows.append((t_reply - t0, t_cmd - t0, t_move - t0))
+            waited = _writer_wait_s(reply)
+            if waited is not None:
+                writer_waits.append(waited)
             print(f"run {k + 1}/{runs}: accepted reply {1e3 * (t_reply - t0):6.1f} ms, first command at "
-                  f"the adapter {1e3 * (t_cmd - t0):6.1f} ms, first motion {1e3 * (t_move - t0):6.1f} ms",
+                  f"the adapter {1e3 * (t_cmd - t0):6.1f} ms, first motion {1e3 * (t_move - t0):6.1f} ms"
+                  + (f" (the recorder waited {1e3 * waited:.1f} ms for its writer)" if waited is not None else ""),
                   flush=True)
         info = machine_info()
         a = np.array(rows)
@@ -149,7 +168,11 @@ def bench_latency(runs: int = 10, record: bool = True, service_port: int | None 
                            (f"the first measured motion (> {MOVED_RAD * 1e3:g} mrad)", 2)):
             p50, p95, mx = _percentiles(a[:, col]).split()
             print(f"| {label} | {p50} | {p95} | {mx} |")
-        print(json.dumps({"runs": runs, "record": record, "latency_s": a.tolist()}))
+        if writer_waits:
+            p50, p95, mx = _percentiles(writer_waits).split()
+            print(f"| (the recorder waiting for its writer process) | {p50} | {p95} | {mx} |")
+        print(json.dumps({"runs": runs, "record": record, "latency_s": a.tolist(),
+                          "writer_wait_s": writer_waits, "load": list(os.getloadavg())}))
         return 0
     finally:
         if tap is not None:

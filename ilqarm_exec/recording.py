@@ -60,6 +60,8 @@ UR_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_
              "wrist_2_joint", "wrist_3_joint")
 WRITER_NICE = 5  # the writer process yields the CPU to the control loop and the adapters
 WRITER_START_TIMEOUT = 30.0  # s for the writer process to start
+IDLE_WRITER_NICE = 19  # a spare writer's start-up yields to everything else
+WRITER_IDLE_POLL = 1.0  # s between an idle writer's checks that its parent lives
 FORWARD_PERIOD = 0.01  # s between the forwarder's batches
 FORWARD_BATCH = 64  # items pickled per GIL hold (~0.1 ms); a backlog goes out in several writes
 MOVING_PHASES = ("plan", "approach")  # where the executor judges tracking (not settle/stopping)
@@ -380,8 +382,8 @@ def _portable(item: tuple) -> tuple:
 class WriterCore:
     """Everything the writer does: builds, encodes and writes the messages, keeps statistics.
 
-    Runs on the recorder's writer thread, or in a writer process (``python -m
-    ilqarm_exec.recording``) for executions. Items are tuples ``(kind, ...)``, see
+    Runs on the recorder's writer thread, or in a writer process (``WriterProcess``) for
+    executions. Items are tuples ``(kind, ...)``, see
     ``RunRecorder``'s producers."""
 
     def __init__(self, mcap_path: str, *, wall_offset: int, chunk_size: int = 256 * 1024,
@@ -399,7 +401,6 @@ class WriterCore:
                          for name, text in M.SCHEMAS.items()}
         self._mcap = self._writer._writer  # the mcap.writer.Writer behind mcap_ros2's
         self._channels: dict[str, int] = {}
-        self._lib_encoders: dict[str, Any] = {}
         self._fast = M.FastEncoders(UR_JOINTS) if fast_cdr else None
         self.counts: dict[str, int] = collections.Counter()
         self.flushes = 0
@@ -489,13 +490,7 @@ class WriterCore:
 
     def _write(self, topic: str, schema: str, msg: dict, mono_ns: int, seq: int = 0) -> None:
         """CDR-encode ``msg`` with mcap_ros2's encoder for ``schema`` and write it."""
-        enc = self._lib_encoders.get(schema)
-        if enc is None:
-            from mcap_ros2._dynamic import serialize_dynamic  # what mcap_ros2's Writer uses
-
-            enc = serialize_dynamic(schema, M.SCHEMAS[schema])[schema]
-            self._lib_encoders[schema] = enc
-        self._write_bytes(topic, schema, enc(msg), mono_ns, seq)
+        self._write_bytes(topic, schema, _lib_encoder(schema)(msg), mono_ns, seq)
 
     def _joint_state(self, topic: str, t_ns: int, q, qd, mono_ns: int, seq: int) -> None:
         if self._fast is not None:
@@ -707,7 +702,233 @@ class WriterCore:
             "final_error", "retime_factor")}
 
 
+_LIB_ENCODERS: dict[str, Any] = {}
+
+
+def _lib_encoder(schema: str):
+    """mcap_ros2's CDR encoder for one of ``M.SCHEMAS`` (what its Writer uses), built once."""
+    enc = _LIB_ENCODERS.get(schema)
+    if enc is None:
+        from mcap_ros2._dynamic import serialize_dynamic
+
+        enc = _LIB_ENCODERS[schema] = serialize_dynamic(schema, M.SCHEMAS[schema])[schema]
+    return enc
+
+
 _FRAME = struct.Struct("<I")
+
+# The writer process's program: SIGINT / SIGTERM ignored before anything else (a Ctrl-C reaches
+# the whole process group, also a writer that is still importing), the start-up niceness set
+# before the imports, then ``_writer_child_main``.
+_WRITER_BOOT = (
+    "import os, signal, sys\n"
+    "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+    "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    "try:\n"
+    "    os.setpriority(os.PRIO_PROCESS, 0, int(sys.argv[2]))\n"
+    "except OSError:\n"
+    "    pass\n"
+    "from ilqarm_exec.recording import _writer_child_main\n"
+    "sys.exit(_writer_child_main(int(sys.argv[1])))\n")
+
+
+_CAP_SYS_NICE = 23
+
+
+def _may_raise_priority() -> bool:
+    """Whether this process may lower a niceness again (CAP_SYS_NICE, or an RLIMIT_NICE that
+    allows nice 0), so that a spare writer can start at IDLE_WRITER_NICE and still record at
+    WRITER_NICE."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:") and int(line.split()[1], 16) >> _CAP_SYS_NICE & 1:
+                return True
+    except (OSError, ValueError, IndexError):
+        if os.geteuid() == 0:
+            return True
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_NICE)[0]
+    except (ImportError, OSError, AttributeError):
+        return False
+    return soft == resource.RLIM_INFINITY or soft >= 20
+
+
+class WriterProcess:
+    """One writer process, started before the run it will record.
+
+    It imports the writer (~0.3 s), prints ``idle`` and waits on its stdin for the run: one
+    frame with the ``WriterCore`` configuration and the summary path (``open``). It then opens
+    the MCAP, writes its header and schemas, prints ``ready`` and records exactly like a writer
+    started for that run (frames of pickled item batches, a 0-length frame: close). While idle
+    it exits by itself when its stdin ends (``discard``, or its parent died: the kernel closes
+    the pipe) or, checked every WRITER_IDLE_POLL s, when its parent process is gone."""
+
+    def __init__(self, nice: int = 0):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.nice = int(nice)
+        self.popen = subprocess.Popen(
+            [sys.executable, "-c", _WRITER_BOOT, str(os.getpid()), str(self.nice)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, bufsize=0)
+        self.idle = False  # its "idle" line was read
+        self.opened = False
+        self.spare = False  # started ahead by a WriterPool
+        self._line = b""
+        self._io = threading.Lock()  # one reader of its stdout at a time
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def _read_line(self, deadline: float) -> str:
+        """The next line of the writer's stdout ("" on EOF or when ``deadline`` passed)."""
+        import select
+
+        fd = self.popen.stdout.fileno()
+        while not self._line.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return ""
+            chunk = os.read(fd, 1)
+            if not chunk:
+                return ""
+            self._line += chunk
+        line, self._line = self._line.decode().strip(), b""
+        return line
+
+    def wait_idle(self, timeout: float) -> str:
+        """Wait until the writer has started (its imports are done); returns an error or ""."""
+        with self._io:
+            if not self.idle:
+                line = self._read_line(time.monotonic() + timeout)
+                if line != "idle":
+                    return (f"writer process exited ({self.popen.poll()}) at start-up"
+                            if line or not self.alive() else f"writer process not started within {timeout:g} s")
+                self.idle = True
+        return ""
+
+    def promote(self) -> None:
+        """Back to the default niceness (a spare starts at IDLE_WRITER_NICE): from now on the
+        run waits for it; it goes to WRITER_NICE itself once its MCAP is open."""
+        if self.nice > 0:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self.popen.pid, 0)
+            except OSError:
+                pass
+
+    def open(self, config: dict[str, Any], summary_path: Path, timeout: float) -> str:
+        """Hand the writer its run and wait for ``ready`` (the MCAP is open, its header on
+        disk); returns an error ("" when ready). A writer is opened once."""
+        if self.opened:
+            raise RuntimeError("this writer process already records a run")
+        self.opened = True
+        self.promote()
+        deadline = time.monotonic() + timeout
+        error = self.wait_idle(timeout)
+        if error:
+            return error
+        data = json.dumps({"config": config, "summary": str(summary_path)}).encode()
+        try:
+            _write_all(self.popen.stdin.fileno(), _FRAME.pack(len(data)) + data)
+        except OSError as exc:
+            return f"writer process: {exc}"
+        with self._io:
+            line = self._read_line(deadline)
+        if line != "ready":
+            return (f"writer process exited ({self.popen.poll()}) at start-up" if line or not self.alive()
+                    else f"writer process not ready within {timeout:g} s")
+        return ""
+
+    def discard(self, timeout: float = 1.0) -> None:
+        """End a writer that records nothing (idle, starting, or failed to open): its stdin
+        ends and it exits; killed if it has not within ``timeout`` (a spare still importing at
+        IDLE_WRITER_NICE on a loaded machine: it holds no file yet). Always reaped."""
+        try:
+            self.popen.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait()
+        self.popen.stdout.close()
+
+
+class WriterPool:
+    """Writer processes started ahead of the runs that use them, so that a run's writer start-up
+    (~0.3 s of interpreter and imports) is off its critical path.
+
+    ``take()`` hands over a started writer (idle, or still importing: the run then waits for
+    the rest of its start-up, at normal priority) or, without a spare, starts one. A
+    ``RunRecorder`` given the pool opens the writer and then, with ``refill``, starts the
+    replacement (``prestart``: one ``Popen``, a few ms, on the recorder's thread before any
+    motion: no helper thread competes with a running control loop for the GIL). Spares start at
+    IDLE_WRITER_NICE, so that their start-up never takes CPU from a running execution (where the
+    niceness cannot be lowered again, at WRITER_NICE). ``close()`` (also at interpreter exit)
+    ends the spares; a spare whose parent dies exits by itself (``WriterProcess``).
+    Thread-safe. ``ilqarm serve`` uses one pool for its journal and every job."""
+
+    def __init__(self, spares: int = 1, refill: bool = True):
+        import atexit
+
+        self.spares, self.refill = int(spares), bool(refill)
+        self.spare_nice = IDLE_WRITER_NICE if _may_raise_priority() else WRITER_NICE
+        self._lock = threading.Lock()
+        self._idle: collections.deque[WriterProcess] = collections.deque()
+        self._closed = False
+        atexit.register(self.close)
+
+    def prestart(self) -> None:
+        """Start spares up to ``spares`` (returns once they are spawned, not started)."""
+        with self._lock:
+            while not self._closed and len(self._idle) < self.spares:
+                writer = WriterProcess(nice=self.spare_nice)
+                writer.spare = True
+                self._idle.append(writer)
+
+    def take(self) -> WriterProcess:
+        """A writer for the next run, not yet opened (``RunRecorder`` opens it)."""
+        dead: list[WriterProcess] = []
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the writer pool is closed")
+            writer = None
+            while self._idle and writer is None:
+                candidate = self._idle.popleft()
+                if candidate.alive():
+                    writer = candidate
+                else:
+                    dead.append(candidate)
+        for d in dead:
+            d.discard()
+        return writer if writer is not None else WriterProcess()
+
+    def wait_started(self, timeout: float) -> bool:
+        """Wait (bounded) until every spare has started (imports done, idle)."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            spares = list(self._idle)
+        return all(not w.wait_idle(max(0.0, deadline - time.monotonic())) for w in spares)
+
+    def pids(self) -> list[int]:
+        """Process ids of the spares."""
+        with self._lock:
+            return [w.pid for w in self._idle]
+
+    def close(self, timeout: float = 1.0) -> None:
+        """End every spare (``WriterProcess.discard``); idempotent. Later ``take()`` calls raise."""
+        with self._lock:
+            self._closed = True
+            spares = list(self._idle)
+            self._idle.clear()
+        for writer in spares:
+            writer.discard(timeout)
 
 
 class RunRecorder:
@@ -722,15 +943,18 @@ class RunRecorder:
     ``writer="thread"``: a writer thread in this process runs ``WriterCore`` (used for plans:
     nothing time-critical runs next to it). ``writer="process"`` (used for executions): a
     forwarder thread wakes every 10 ms, pickles what is queued and writes it to the stdin of
-    a writer process (``python -m ilqarm_exec.recording``) that runs ``WriterCore``; the
-    encoding then never holds this process's GIL (a preempted writer thread holding the GIL
-    would stall the control loop), and a SIGKILLed executor leaves a writer that still finishes
-    the MCAP. Use as a context manager or call ``close()``."""
+    a writer process (``WriterProcess``) that runs ``WriterCore``; the encoding then never
+    holds this process's GIL (a preempted writer thread holding the GIL would stall the control
+    loop), and a SIGKILLed executor leaves a writer that still finishes the MCAP. The writer
+    process comes from ``pool`` (a ``WriterPool``: started ahead, so the constructor only waits
+    for the run's MCAP to open) or is started by the constructor, which waits for it either way
+    (``writer_start_s``). Use as a context manager or call ``close()``."""
 
     def __init__(self, run_dir: Path, name: str, kind: str, *, command: Sequence[str] | None = None,
                  queue_size: int = 200_000, flush_interval: float = 0.2,
                  chunk_size: int = 256 * 1024, tf_rate_hz: float = 50.0, rrd: bool = True,
-                 fast_cdr: bool = True, writer: str = "thread", rt_priority: int = 0):
+                 fast_cdr: bool = True, writer: str = "thread", rt_priority: int = 0,
+                 pool: WriterPool | None = None):
         if writer not in ("thread", "process"):
             raise ValueError(f"writer must be 'thread' or 'process', not {writer!r}")
         self.run_dir = Path(run_dir)
@@ -756,6 +980,8 @@ class RunRecorder:
         self._stats: dict[str, Any] | None = None
         self._writer_error = ""
         self._rt_priority = int(rt_priority)
+        self._writer_process: WriterProcess | None = None
+        self.writer_start_s = 0.0  # how long the recorder waited for its writer process
         # a summary from the start, so that a killed run is still listed (outcome "running")
         write_summary(self.summary_path, {
             "name": name, "kind": kind, "outcome": "running",
@@ -770,37 +996,28 @@ class RunRecorder:
             self._proc = None
             target = self._run_thread
         else:
+            # Wait for the writer process's ``ready`` (its MCAP is open, header on disk), so that
+            # its start-up never overlaps what is being recorded; from a pool the writer has
+            # usually started already and this takes a few ms.
             self._core = None
-            env = dict(os.environ)
-            env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "ilqarm_exec.recording", json.dumps(config),
-                 str(self.summary_path)],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, bufsize=0)
-            self._await_writer(WRITER_START_TIMEOUT)
+            t0 = time.monotonic()
+            self._writer_process = pool.take() if pool is not None else WriterProcess()
+            self._writer_error = self._writer_process.open(config, self.summary_path, WRITER_START_TIMEOUT)
+            self.writer_start_s = time.monotonic() - t0
+            if pool is not None and pool.refill:
+                pool.prestart()  # the next run's writer starts now, at a low priority
+            self._proc = self._writer_process.popen
+            if self._writer_error:  # nothing can be recorded: every item counts as dropped
+                self._writer_process.discard()
+                self._closed = True
             target = self._run_forwarder
         self._thread = threading.Thread(target=target, name=f"ilqarm-recorder-{writer}", daemon=True)
         self._thread.start()
 
-    def _await_writer(self, timeout: float) -> None:
-        """Wait for the writer process's ``ready`` line (its MCAP is open, header on disk), so
-        that its start-up (~0.3 s of imports) never overlaps what is being recorded."""
-        import select
-
-        fd = self._proc.stdout.fileno()
-        deadline = time.monotonic() + timeout
-        line = b""
-        while not line.endswith(b"\n"):
-            left = deadline - time.monotonic()
-            ready, _, _ = select.select([fd], [], [], max(0.0, left))
-            if not ready:
-                self._writer_error = f"writer process not ready within {timeout:g} s"
-                return
-            chunk = os.read(fd, 1)
-            if not chunk:
-                self._writer_error = f"writer process exited ({self._proc.poll()}) at start-up"
-                return
-            line += chunk
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's id (None: a writer thread)."""
+        return self._proc.pid if self._proc is not None else None
 
     # ---- producers (never block) --------------------------------------------------------------
 
@@ -931,6 +1148,9 @@ class RunRecorder:
 
     def _finish_process(self) -> dict[str, Any]:
         proc = self._proc
+        if self._writer_error and self._writer_process.popen.stdout.closed:  # discarded at start
+            counts = mcap_statistics(self.mcap_path)
+            return {"counts": (counts or {}).get("channels", {}), "errors": [self._writer_error]}
         try:
             if not self._writer_error:
                 _write_all(proc.stdin.fileno(), _FRAME.pack(0))  # 0: close
@@ -989,7 +1209,11 @@ class RunRecorder:
                          "flush_interval_s": self.flush_interval,
                          "commands": stats.get("commands"), "states": stats.get("states"),
                          "iterations": stats.get("iterations"),
-                         "writer_cpu_s": stats.get("writer_cpu_s"), "errors": errors},
+                         "writer_cpu_s": stats.get("writer_cpu_s"), "errors": errors,
+                         "writer_start_s": (round(self.writer_start_s, 4)
+                                            if self._writer_process is not None else None),
+                         "writer_spare": (self._writer_process.spare
+                                          if self._writer_process is not None else None)},
             "gaps_ms": {"commands": stats.get("max_command_gap_ms"),
                         "states": stats.get("max_state_gap_ms")},
             "recovered": False,
@@ -1027,25 +1251,54 @@ def _read_exact(fd: int, n: int) -> bytes | None:
     return b"".join(chunks)
 
 
-def _writer_process_main(argv: Sequence[str]) -> int:
-    """The writer process: frames of pickled item batches on stdin (a 0-length frame: close),
-    statistics as one JSON line on stdout. It ignores SIGINT/SIGTERM (the executor stops the
-    arms and then closes the recorder); if its stdin ends without a close frame (the executor
-    was killed), it still finishes the MCAP and updates summary.json from it."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+def _warm_up() -> None:
+    """What every run's writer needs, loaded while it is idle: the MCAP / ros2 writer modules
+    and the CDR encoders of every schema (``WriterCore._write`` takes them from the cache)."""
+    import mcap.writer  # noqa: F401
+    import mcap_ros2.writer  # noqa: F401
+
+    for name in M.SCHEMAS:
+        _lib_encoder(name)
+
+
+def _writer_child_main(parent_pid: int) -> int:
+    """The writer process (``WriterProcess``; SIGINT / SIGTERM are already ignored): start up,
+    print ``idle``, wait for the run's frame on stdin, then record it (``_record_run``). Exits
+    0 without recording when its stdin ends first or its parent ``parent_pid`` is gone."""
     import select
 
-    config = json.loads(argv[0])
-    summary_path = Path(argv[1])
+    _warm_up()
+    try:
+        os.write(sys.stdout.fileno(), b"idle\n")  # unbuffered: nothing left to flush at exit
+    except BrokenPipeError:
+        return 0  # the parent died while this process was starting
+    fd = sys.stdin.buffer.fileno()
+    while not select.select([fd], [], [], WRITER_IDLE_POLL)[0]:
+        if os.getppid() != parent_pid:
+            return 0  # orphaned while idle (the pipe's write end leaked into another process)
+    head = _read_exact(fd, _FRAME.size)
+    data = _read_exact(fd, _FRAME.unpack(head)[0]) if head is not None else None
+    if not data:
+        return 0  # discarded (or the parent died) before any run
+    opened = json.loads(data)
+    return _record_run(opened["config"], Path(opened["summary"]))
+
+
+def _record_run(config: dict[str, Any], summary_path: Path) -> int:
+    """Record one run: frames of pickled item batches on stdin (a 0-length frame: close),
+    statistics as one JSON line on stdout. The executor stops the arms on SIGINT / SIGTERM and
+    then closes the recorder; if stdin ends without a close frame (the executor was killed),
+    the writer still finishes the MCAP and updates summary.json from it."""
+    import select
+
     core = WriterCore(**config)
     core.flush()  # the header and schemas are on disk
-    sys.stdout.write("ready\n")
-    sys.stdout.flush()
-    try:  # started at full priority (quickly); from now on it yields to the control loop
-        os.nice(WRITER_NICE)  # it needs ~5-10 % of a core
+    try:  # from now on it yields to the control loop; it needs ~5-10 % of a core
+        os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
     except OSError:
         pass
+    sys.stdout.write("ready\n")
+    sys.stdout.flush()
     fd = sys.stdin.buffer.fileno()
     closed = False
     while True:
@@ -1354,6 +1607,3 @@ def resolve_run(spec: str | Path, root: Path | None = None) -> Path:
     raise FileNotFoundError(f"{spec!r} matches {len(partial)} runs under {root}: "
                             + ", ".join(r.name for r in partial[:5]))
 
-
-if __name__ == "__main__":  # the writer process of a RunRecorder(writer="process")
-    sys.exit(_writer_process_main(sys.argv[1:]))

@@ -199,11 +199,14 @@ class Service:
         self._status_pub = None
         self._monitor: threading.Thread | None = None
         self.journal = None
+        self.writer_pool = None  # writer processes started ahead: a job's recorder opens at once
         if settings.record:
-            from .recording import RunRecorder, new_run_dir
+            from .recording import RunRecorder, WriterPool, new_run_dir
 
+            self.writer_pool = WriterPool()
             self.journal = RunRecorder(new_run_dir(f"serve-{self.cell_name}", settings.log_root),
-                                       f"serve-{self.cell_name}", "serve", rrd=False, writer="process")
+                                       f"serve-{self.cell_name}", "serve", rrd=False, writer="process",
+                                       pool=self.writer_pool)
 
     # ---- life cycle
     def start(self) -> None:
@@ -229,6 +232,8 @@ class Service:
         self.link.close()
         if self.journal is not None:
             self.journal.close(outcome="closed")
+        if self.writer_pool is not None:
+            self.writer_pool.close()  # the spare writer process ends with the service
 
     # ---- status
     def _arm_snapshot(self) -> list[dict[str, Any]]:
@@ -392,8 +397,12 @@ class Service:
         from .recording import RunRecorder, new_run_dir
 
         job.run_dir = new_run_dir(name, self.settings.log_root)
+        process = writer == "process"
+        # the forwarder next to a SCHED_FIFO control loop runs SCHED_FIFO 1, as for `ilqarm run`
+        forwarder = 1 if process and self.settings.executor.realtime_priority > 1 else 0
         job.recorder = RunRecorder(job.run_dir, name, f"remote-{job.kind}", rrd=self.settings.rrd,
-                                   writer=writer)
+                                   writer=writer, rt_priority=forwarder,
+                                   pool=self.writer_pool if process else None)
         query = job.query
         job.recorder.record_service_request(job.request_id, job.kind, str(query.key_expr),
                                             query.payload.to_bytes() if query.payload is not None else b"")

@@ -150,7 +150,11 @@ def test_every_solver_iteration_is_in_the_mcap(plan_run):
         assert m.convergence == pytest.approx(r.convergence, rel=1e-9, abs=1e-15)
         assert m.min_distance == pytest.approx(r.min_distance, rel=1e-9)
         assert tuple(m.arm_names) == ARMS
-        assert M.stamp_to_s(m.header.stamp) == pytest.approx(r.elapsed_s, abs=0.5)
+        # header stamp = plan time: the recorded iteration's own time since planning started
+        # (not compared with the in-memory run's: that one may include compiling the planner)
+        assert M.stamp_to_s(m.header.stamp) == pytest.approx(m.elapsed_s, abs=1e-9)
+    elapsed = [m.elapsed_s for m in msgs]
+    assert elapsed == sorted(elapsed) and elapsed[0] >= 0
 
 
 def test_every_solver_iteration_is_in_the_rrd(plan_run):
@@ -229,38 +233,54 @@ class Tee:
         self.recorder.on_check(report)
 
 
+def forwarder_priority() -> int:
+    """The recorder's forwarder priority next to the executor's default loop (as ``ilqarm run``
+    chooses it, ``cli_motion._forwarder_priority``): SCHED_FIFO 1 below a SCHED_FIFO loop."""
+    from ilqarm_exec.executor import ExecutorConfig
+
+    return 1 if ExecutorConfig().realtime_priority > 1 else 0
+
+
 @pytest.fixture(scope="module")
 def exec_run(tmp_path_factory):
+    """One recorded execution on an embedded cell, exactly once. The cell, the loop and the
+    recorder's forwarder get the priorities ``ilqarm run`` gives them (the embedded cell's node
+    SCHED_FIFO 10 where permitted, the loop 20, the forwarder 1); the writer comes from a
+    ``WriterPool`` (started ahead, as in ``ilqarm serve``)."""
     from hw_adapters import zenoh_session
     from ilqarm_exec.check import check_plan
     from ilqarm_exec.executor import Executor
     from ilqarm_exec.motion import SIM_CELL_NAME, embedded_cell, executor_link
+    from ilqarm_exec.recording import WriterPool
     from planner.problem import load_problem
     from planner.solver import plan as run_planner
 
     problem = load_problem(CROSS)
     plan = run_planner(problem)
     assert plan.success
-    base = tmp_path_factory.mktemp("exec")
-    for attempt in range(3):  # a loaded machine can starve the simulated cell (its watchdog)
-        run = base / f"run{attempt}"
-        recorder = RunRecorder(run, problem.name, "test", writer="process")
-        recorder.record_problem(problem)
-        recorder.record_plan(plan)
-        tee = Tee(recorder)
-        port = zenoh_session.free_port()
-        with embedded_cell(problem=CROSS, cell=None, cell_name=SIM_CELL_NAME, port=port), \
-                executor_link(SIM_CELL_NAME, plan.arm_names, port, None, observer=tee) as link:
-            executor = Executor(link, problem.robot.limits, observer=tee)
-            recorder.begin_execution(plan.arm_names)
-            recorder.on_check(check_plan(plan, problem.robot.limits))
-            result = executor.execute(plan, goal=plan.goal)
-            recorder.end_execution(result)
-        summary = recorder.close()
-        if result.outcome == "succeeded":
-            break
-        print(f"attempt {attempt + 1}: {result.summary()}")
-    assert result.outcome == "succeeded", result.summary()
+    run = tmp_path_factory.mktemp("exec") / "run"
+    pool = WriterPool(refill=False)
+    try:
+        pool.prestart()
+        assert pool.wait_started(60)
+        recorder = RunRecorder(run, problem.name, "test", writer="process", pool=pool,
+                               rt_priority=forwarder_priority())
+    finally:
+        pool.close()
+    recorder.record_problem(problem)
+    recorder.record_plan(plan)
+    tee = Tee(recorder)
+    port = zenoh_session.free_port()
+    with embedded_cell(problem=CROSS, cell=None, cell_name=SIM_CELL_NAME, port=port), \
+            executor_link(SIM_CELL_NAME, plan.arm_names, port, None, observer=tee) as link:
+        executor = Executor(link, problem.robot.limits, observer=tee)
+        recorder.begin_execution(plan.arm_names)
+        recorder.on_check(check_plan(plan, problem.robot.limits))
+        result = executor.execute(plan, goal=plan.goal)
+        recorder.end_execution(result)
+    summary = recorder.close()
+    assert result.outcome == "succeeded", f"{result.summary()}\nrecorded gaps: {summary['gaps_ms']}"
+    assert summary["recorder"]["writer_spare"] is True
     return run, tee, result, summary, problem
 
 
@@ -317,8 +337,9 @@ def test_message_counts_match_summary_and_mcap_statistics(exec_run):
     assert summary["recorder"]["writer"] == "process"
     assert counts[M.TOPIC_TRACKING] == len(tee.commands)
     assert counts[M.TOPIC_RESULT] == 1 and counts[M.TOPIC_CHECK] == 2  # plan check, start check
-    # link frames decimated to 50 Hz
-    span = summary["durations_s"]["execution"]
+    # link frames decimated to 50 Hz of command time (the execution's span also holds the wait
+    # for the cell's adapters before the first command)
+    span = (tee.commands[-1][0] - tee.commands[0][0]) * 1e-9
     assert 40 * (span - 0.5) < counts[M.TOPIC_TF_COMMANDED] <= 50 * span + 2
     assert counts[M.TOPIC_TF_MEASURED] == counts[M.TOPIC_TF_COMMANDED]
     kinds = [e["kind"] for e in summary["events"]]
@@ -443,36 +464,134 @@ def test_a_full_queue_counts_drops(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
+# writer processes started ahead (WriterPool)
+
+def process_gone(pid: int) -> bool:
+    """No such process, or only its zombie (not ours to reap)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def wait_gone(pids, timeout: float) -> list[int]:
+    """The pids still running after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    left = [p for p in pids if not process_gone(p)]
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)
+        left = [p for p in left if not process_gone(p)]
+    return left
+
+
+def test_a_pool_hands_over_a_started_writer_and_starts_the_next(tmp_path):
+    from ilqarm_exec.recording import (IDLE_WRITER_NICE, WRITER_NICE, WriterPool,
+                                       _may_raise_priority)
+
+    pool = WriterPool()
+    try:
+        pool.prestart()
+        assert pool.wait_started(60)
+        (spare,) = pool.pids()
+        if _may_raise_priority():  # its start-up yielded to everything else
+            assert os.getpriority(os.PRIO_PROCESS, spare) == IDLE_WRITER_NICE
+        rec = RunRecorder(tmp_path / "run", "pooled", "test", writer="process", pool=pool, rrd=False)
+        assert rec.writer_pid == spare
+        assert os.getpriority(os.PRIO_PROCESS, spare) == WRITER_NICE  # recording: as any writer
+        (replacement,) = pool.pids()  # the next run's writer, started by the recorder
+        assert replacement != spare
+        rec.begin_execution(ARMS)
+        q = np.zeros((2, 6))
+        for _ in range(100):
+            rec.on_command(time.monotonic_ns(), "plan", q, q, q)
+        s = rec.close()
+        assert s["messages"][M.joint_state_topic("a0", "commanded")] == 100
+        assert s["recorder"]["writer_spare"] is True and not s["recorder"]["errors"]
+        assert mcap_statistics(tmp_path / "run" / "run.mcap") is not None
+        assert process_gone(spare)  # reaped by close()
+        assert not process_gone(replacement)
+    finally:
+        pool.close()
+    assert process_gone(replacement) and pool.pids() == []
+    with pytest.raises(RuntimeError):
+        pool.take()
+
+
+_SPARE_OWNER = """
+import os, sys, time
+from ilqarm_exec.recording import WriterPool
+pool = WriterPool()
+pool.prestart()
+assert pool.wait_started(60)
+holder = 0
+if sys.argv[1] == "leaked-pipe":  # a child that keeps the spare's stdin open (fork, no exec)
+    holder = os.fork()
+    if holder == 0:
+        time.sleep(60)
+        os._exit(0)
+try:
+    print(pool.pids()[0], holder, flush=True)
+    if sys.argv[1] != "exit":
+        time.sleep(60)
+except KeyboardInterrupt:  # Ctrl-C: a normal exit (the pool closes at exit)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize("end", ["exit", "sigint", "sigterm", "sigkill", "leaked-pipe"])
+def test_a_spare_writer_never_outlives_its_parent(end):
+    """However the process owning a pool ends (normal exit; Ctrl-C to its process group, which
+    the writer ignores; SIGTERM and SIGKILL, which run no clean-up; SIGKILL while a forked
+    child still holds the spare's stdin), the idle spare exits by itself."""
+    proc = subprocess.Popen([sys.executable, "-c", _SPARE_OWNER, end], env=ENV, cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True, start_new_session=True)
+    holder = 0
+    try:
+        spare, holder = map(int, proc.stdout.readline().split())
+        assert not process_gone(spare)
+        if end == "sigint":
+            os.killpg(proc.pid, signal.SIGINT)  # like Ctrl-C: the owner and the spare
+        elif end != "exit":
+            proc.send_signal({"sigterm": signal.SIGTERM}.get(end, signal.SIGKILL))
+        proc.wait(30)
+        assert wait_gone([spare], 10) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        if holder and not process_gone(holder):
+            os.kill(holder, signal.SIGKILL)
+        proc.stdout.close()
+
+
+# ---------------------------------------------------------------------------------------------
 # crash safety: SIGKILL, SIGINT
 
 def _start_run(tmp_path: Path, commands: int = 300) -> tuple[subprocess.Popen, Path]:
     """``ilqarm run`` in its own process group, returned once the MCAP on disk (read as it
-    grows) holds ``commands`` commands of each arm: the motion is under way. Retried when the
-    run ends by itself first (on a loaded machine the simulated cell's watchdog can fire)."""
+    grows) holds ``commands`` commands of each arm: the motion is under way."""
     topic = M.joint_state_topic("a1", "commanded")
-    for attempt in range(3):
-        log_dir = tmp_path / f"logs{attempt}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "ilqarm_exec", "run", "--log-dir", str(log_dir)], cwd=ROOT,
-            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True)  # its own process group: the run, its writer, its cell
-        lines: list[str] = []
-        try:
-            wait_line(proc, "executing", 60, lines)
-            deadline = time.monotonic() + 30
-            while proc.poll() is None:
-                assert time.monotonic() < deadline, "".join(lines)
-                mcaps = list(log_dir.rglob("run.mcap"))
-                if mcaps and len(read_run(mcaps[0], topics=[topic]).get(topic)) >= commands:
-                    return proc, log_dir
-                time.sleep(0.05)
-        except BaseException:
-            os.killpg(proc.pid, signal.SIGKILL)
-            raise
-        out = proc.stdout.read()
-        proc.stdout.close()
-        print(f"attempt {attempt + 1}: the run ended by itself: {''.join(lines)}{out}")
-    raise AssertionError("ilqarm run ended before the motion was under way, 3 times")
+    log_dir = tmp_path / "logs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ilqarm_exec", "run", "--log-dir", str(log_dir)], cwd=ROOT,
+        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)  # its own process group: the run, its writer, its cell
+    lines: list[str] = []
+    try:
+        wait_line(proc, "executing", 60, lines)
+        deadline = time.monotonic() + 30
+        while proc.poll() is None:
+            assert time.monotonic() < deadline, "".join(lines)
+            mcaps = list(log_dir.rglob("run.mcap"))
+            if mcaps and len(read_run(mcaps[0], topics=[topic]).get(topic)) >= commands:
+                return proc, log_dir
+            time.sleep(0.05)
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    out = proc.stdout.read()
+    proc.stdout.close()
+    raise AssertionError(f"ilqarm run ended before the motion was under way: {''.join(lines)}{out}")
 
 
 def test_sigkill_mid_execution_then_logs_recover(tmp_path):
@@ -511,17 +630,13 @@ def test_sigkill_mid_execution_then_logs_recover(tmp_path):
 def test_sigint_mid_execution_finalizes_both_files(tmp_path):
     from mcap.reader import make_reader
 
-    for attempt in range(3):  # a loaded machine can starve the simulated cell (its watchdog)
-        proc, log_dir = _start_run(tmp_path / f"try{attempt}")
-        os.kill(proc.pid, signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-        if "cancelled (SIGINT)" in out:
-            break
-        print(f"attempt {attempt + 1}: {out}")
+    proc, log_dir = _start_run(tmp_path)
+    os.kill(proc.pid, signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 5, out  # aborted: a synchronized stop
     assert "cancelled (SIGINT)" in out and "recorded" in out
     run = only_run(log_dir)

@@ -73,29 +73,28 @@ def test_replay_without_a_display_writes_the_rrd(planned, tmp_path):
 
 def test_replay_execute_runs_the_recorded_plan_on_running_adapters(planned):
     logs, run = planned
-    for attempt in range(3):  # a loaded machine can starve the simulated cell (its watchdog)
-        port = zs.free_port()
-        node = subprocess.Popen(
-            [sys.executable, "-m", "hw_adapters.node", "--cell", str(CELL_FILE), "--problem",
-             str(CROSS), "--connect", zs.loopback_endpoint(port), "--log-level", "WARNING"],
-            env=ENV, stdin=subprocess.DEVNULL)
-        try:
-            r = ilqarm("replay", run.name, "--log-dir", logs, "--execute", "--port", port)
-        finally:
-            if node.poll() is None:
-                node.send_signal(signal.SIGTERM)
-                try:
-                    node.wait(10)
-                except subprocess.TimeoutExpired:
-                    node.kill()
-        if r.returncode == 0:
-            break
-        print(f"attempt {attempt + 1}: exit {r.returncode}\n{r.stdout}{r.stderr}")
+    port = zs.free_port()
+    # the adapters' control loop SCHED_FIFO where permitted, as `ilqarm run` starts its cell
+    # (ilqarm_exec.motion.embedded_cell): a SCHED_OTHER node is starved on a loaded machine
+    rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+    node = subprocess.Popen(
+        [sys.executable, "-m", "hw_adapters.node", "--cell", str(CELL_FILE), "--problem",
+         str(CROSS), "--connect", zs.loopback_endpoint(port), "--log-level", "WARNING", *rt],
+        env=ENV, stdin=subprocess.DEVNULL)
+    try:
+        r = ilqarm("replay", run.name, "--log-dir", logs, "--execute", "--port", port)
+    finally:
+        if node.poll() is None:
+            node.send_signal(signal.SIGTERM)
+            try:
+                node.wait(10)
+            except subprocess.TimeoutExpired:
+                node.kill()
+                node.wait(5)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "re-executing the plan recorded in" in r.stdout and "succeeded" in r.stdout
     replays = sorted(p for p in logs.iterdir() if p.is_dir() and "replay-" in p.name)
-    assert len(replays) == attempt + 1
-    replays = replays[-1:]
+    assert len(replays) == 1
     s = json.loads((replays[0] / "summary.json").read_text())
     assert s["kind"] == "replay-execute" and s["outcome"] == "succeeded"
     assert s["messages"][M.joint_state_topic("a0", "commanded")] > 2000

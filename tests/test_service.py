@@ -90,6 +90,42 @@ def reversed_problem() -> dict:
     return raw
 
 
+def writer_processes(pid: int) -> list[int]:
+    """The recorder writer processes that process ``pid`` started (any of its threads)."""
+    children = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            children.update(int(c) for c in (task / "children").read_text().split())
+        except FileNotFoundError:
+            pass
+    found = []
+    for child in children:
+        try:
+            if b"_writer_child_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                found.append(child)
+        except FileNotFoundError:
+            pass
+    return found
+
+
+def final_summary(run_dir: Path, timeout: float = 20.0) -> dict:
+    """A job's summary.json once its recorder has closed (the job's slot is freed, and its
+    reply sent, before that)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if summary["outcome"] != "running" or time.monotonic() > deadline:
+            return summary
+        time.sleep(0.05)
+
+
+def process_gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("service-logs")
@@ -101,8 +137,14 @@ def service(tmp_path_factory):
         raise
     yield proc, client, tmp
     client.close()
-    out = stop_service(proc)
+    writers = writer_processes(proc.pid)  # the journal's and the next job's spare
+    out = stop_service(proc)  # SIGTERM
     assert proc.returncode == 0, out
+    assert len(writers) == 2, (writers, out)
+    deadline = time.monotonic() + 10
+    while not all(process_gone(w) for w in writers):
+        assert time.monotonic() < deadline, f"writer processes outlived the service: {writers}"
+        time.sleep(0.05)
 
 
 def test_status_reports_idle_and_the_joint_states(service):
@@ -134,6 +176,7 @@ def test_plan_run_busy_cancel(service):
         assert busy.value.code == "busy"
         status = client.wait_idle(30)
         assert status["last_result"]["outcome"] == "succeeded"
+        assert final_summary(Path(started["run_dir"]))["recorder"]["writer_spare"] is True  # started ahead
         assert np.allclose(joints(status), [[3.942, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # run the way back (TOML text body), waiting for the end
@@ -172,7 +215,7 @@ def test_plan_run_busy_cancel(service):
         time.sleep(0.3)
         assert np.allclose(joints(client.status()), q, atol=1e-6)  # and stay there
         run_dir = Path(cancel["run_dir"])
-        summary = json.loads((run_dir / "summary.json").read_text())
+        summary = final_summary(run_dir)
         assert summary["outcome"] == "cancelled"
         assert [e["kind"] for e in summary["events"]].count("cancel") == 1
         data = read_run(run_dir / "run.mcap", [
