@@ -63,7 +63,7 @@ def _percentiles(values) -> str:
 def _writer_wait_s(reply: dict, timeout: float = 5.0) -> float | None:
     """How long the job's recorder waited for its writer process, from the run's summary.json
     once the recorder has closed (None: not recorded)."""
-    run_dir = (reply.get("result") or {}).get("run_dir")
+    run_dir = reply.get("run_dir")  # the reply's result (RemoteClient.execute)
     if not run_dir:
         return None
     deadline = time.monotonic() + timeout
