@@ -356,7 +356,12 @@ def test_tracking_error_and_tf(exec_run):
     stats = summary["tracking_error"]["arms"]
     for a, arm in enumerate(ARMS):
         assert stats[arm]["samples"] > 2000
-        assert 0 < stats[arm]["mean"] <= stats[arm]["p95"] <= stats[arm]["max"] < 0.2
+        # (the mean can exceed the 95th percentile: the error is a few large values at the
+        # start and end of the motion and many small ones)
+        assert 0 < stats[arm]["mean"] <= stats[arm]["max"] < 0.2
+        assert 0 < stats[arm]["p95"] <= stats[arm]["max"]
+        err_all = np.array([m.error for m in track]).reshape(len(track), 2, 6)[:, a]
+        np.testing.assert_allclose(stats[arm]["max_all_phases"], np.abs(err_all).max(), rtol=1e-9)
         err = np.array([m.error for m in track]).reshape(len(track), 2, 6)[:, a]
         np.testing.assert_allclose(np.max(np.abs(err), axis=1), [m.max_abs[a] for m in track])
     # the commanded link frames are the forward kinematics of the command with the same sequence
