@@ -27,6 +27,7 @@ from ilqarm_exec.interpolate import PlanInterpolator
 from planner.plan import Plan
 from planner.problem import load_problem
 from planner.solver import plan as run_planner
+from tests.processes import end_process
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
@@ -56,17 +57,7 @@ def start_node(port: int, arms: str | None = None, listen: int | None = None) ->
 
 
 def stop_process(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        try:
-            os.kill(proc.pid, signal.SIGCONT)
-        except ProcessLookupError:
-            pass
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    end_process(proc, resume=True)  # a fault test may have SIGSTOPped it
 
 
 @pytest.fixture(scope="module")

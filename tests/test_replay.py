@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 from hw_adapters import zenoh_session as zs
 from ilqarm_exec import ros2_msgs as M
 from ilqarm_exec.recording import read_run
+from tests.processes import end_process
 
 ROOT = Path(__file__).resolve().parents[1]
 CROSS = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
@@ -84,13 +84,7 @@ def test_replay_execute_runs_the_recorded_plan_on_running_adapters(planned):
     try:
         r = ilqarm("replay", run.name, "--log-dir", logs, "--execute", "--port", port)
     finally:
-        if node.poll() is None:
-            node.send_signal(signal.SIGTERM)
-            try:
-                node.wait(10)
-            except subprocess.TimeoutExpired:
-                node.kill()
-                node.wait(5)
+        end_process(node, timeout=10)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "re-executing the plan recorded in" in r.stdout and "succeeded" in r.stdout
     replays = sorted(p for p in logs.iterdir() if p.is_dir() and "replay-" in p.name)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from hw_adapters import zenoh_session as zs
 from ilqarm_exec import service as S
 from ilqarm_exec.recording import read_run
 from ilqarm_exec.remote import RemoteClient, RemoteError, ServiceUnavailable, StatusLog
+from tests.processes import end_process
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
@@ -39,13 +39,7 @@ def start_service(tmp: Path, service_port: int, cell_port: int, extra=()) -> sub
 
 
 def stop_service(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    end_process(proc, timeout=20)
     return proc.stdout.read() if proc.stdout else ""
 
 
