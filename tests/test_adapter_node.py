@@ -24,20 +24,11 @@ from hw_adapters import zenoh_session as zs
 from hw_adapters.node import node_command
 from hw_adapters.protocol import (AdapterStatus, ControlCode, ControlRequest, DropReason,
                                   FaultCode, JointCommand)
+from tests.support import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 CELL = "dual_ur5e"
 HOME = np.array([0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0])
-
-
-def wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.002)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 class FakeExecutor:

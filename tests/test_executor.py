@@ -27,23 +27,13 @@ from ilqarm_exec.interpolate import PlanInterpolator
 from planner.plan import Plan
 from planner.problem import load_problem
 from planner.solver import plan as run_planner
-from tests.processes import end_process
+from tests.support import end_process, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
 CELL_FILE = ROOT / "configs" / "cells" / "dual_ur5e.toml"
 CELL = "dual_ur5e"
 ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-
-
-def wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.002)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def start_node(port: int, arms: str | None = None, listen: int | None = None) -> subprocess.Popen:

@@ -13,7 +13,7 @@ import pytest
 from hw_adapters import zenoh_session as zs
 from ilqarm_exec import ros2_msgs as M
 from ilqarm_exec.recording import read_run
-from tests.processes import end_process
+from tests.support import end_process
 
 ROOT = Path(__file__).resolve().parents[1]
 CROSS = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"

@@ -21,7 +21,7 @@ from hw_adapters import zenoh_session as zs
 from ilqarm_exec import service as S
 from ilqarm_exec.recording import read_run
 from ilqarm_exec.remote import RemoteClient, RemoteError, ServiceUnavailable, StatusLog
-from tests.processes import end_process
+from tests.support import end_process
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
