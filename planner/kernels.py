@@ -1,4 +1,6 @@
-"""Compiled inner loops (numba) of the ILQ game for the arms' double-integrator dynamics.
+"""Compiled inner loops (numba) of the ILQ game for the arms' double-integrator dynamics:
+the Riccati recursion, the strategy rollout, and the assembly of the players' cost derivatives
+(``add_pair_penalties``, ``add_joint_terms``).
 
 The Riccati recursion and the strategy rollout are sequential in time with small matrices
 (24 x 24 for two arms), where numpy's per-call overhead costs as much as the arithmetic. Here

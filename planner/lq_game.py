@@ -65,8 +65,8 @@ def _at(M: np.ndarray, t: int, ndim: int) -> np.ndarray:
 
 
 # Up to this many players the compiled recursion (kernels.py) is faster than the dense numpy
-# one below; with more, the dense products' BLAS calls win (measured: 3x faster for 2 arms,
-# 1.25x for 3, 0.7x for 4; see BENCHMARKS.md).
+# one below; with more, the dense products' BLAS calls win (measured 2026-12-13 on games taken
+# from ring2/3/4 plans: 0.77 vs 2.33 ms, 2.85 vs 3.57 ms, 9.8 vs 6.1 ms per solve).
 STRUCTURED_MAX_PLAYERS = 3
 
 
