@@ -1,0 +1,257 @@
+"""Certified infeasibility: a proof that no valid motion exists for one arm of a problem.
+
+A benchmark instance is a random start and goal with a collision-free start, goal and a
+colliding straight line; nothing guarantees that a collision-free motion between them
+exists. ``certify_arm`` looks for a proof that it does not, sound by construction:
+
+* **Relaxation.** Only one arm, alone in the cell (the other arms and their bases removed),
+  and only its capsules that do not move with the wrist joints 4-6 (checked numerically, not
+  by name: on the UR5e that keeps base, shoulder, upper arm, elbow, forearm and wrist 1, whose
+  capsule lies on the wrist-1 axis). Removing bodies only adds free space, so if this arm
+  cannot move from its start to its goal, no motion of the whole cell can.
+* **Certified cells.** The remaining geometry depends on (pan, lift, elbow) only. That space
+  is cut into cubes; a cube is *blocked* when at its centre some pair is closer than the
+  clearance by more than the most its distance can change inside the cube. That bound: a
+  rotation by at most ``h`` of joint m moves a point by at most ``h`` times its distance from
+  joint m's axis, and that distance is at most the sum of the rigid link offsets from joint m's
+  origin to the point (``displacement_bounds``), whatever the other joints do; a pair's
+  distance changes by at most the sum of both bodies' displacements. Cubes that are neither
+  blocked nor certainly clear are split in 8 (down to ``cells`` per 2 pi), and a cube still
+  undecided at the finest level counts as free.
+* **Connectivity.** Over the joints' whole ranges (pan and lift +-2 pi, the elbow +-pi; the
+  geometry repeats every 2 pi, the joint values do not), the cubes reachable from the start's
+  cube through unblocked cubes sharing a face, edge or corner. If the goal's cube is not among
+  them, every continuous path from start to goal enters a blocked cube: the arm's motion is
+  infeasible at that clearance.
+
+The converse does not hold: an arm that is not certified may still have no motion (the wrist
+and the other arms are ignored, undecided cubes count as free). Distances are the planner's own
+capsule model (``CellCollision``), so "infeasible" means infeasible for ``CellValidator`` at
+``clearance`` -- the judge every planner of the benchmark is measured by.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .collision import CellCollision
+from .problem import Problem, parse_problem
+from .robot import DOF, ArmModel
+
+POSITIONAL_JOINTS = 3  # pan, lift, elbow: what the kept geometry depends on
+
+
+@dataclass(frozen=True)
+class CertificateSettings:
+    clearance: float = 0.01  # m: what a valid motion keeps (the validator's default)
+    coarse: int = 32  # cubes per 2 pi at the first level (even)
+    cells: int = 512  # cubes per 2 pi at the finest level: coarse * 2^k
+    chunk: int = 4096  # configurations per CellCollision.evaluate call
+
+    def __post_init__(self):
+        if self.coarse < 2 or self.coarse % 2:
+            raise ValueError("coarse must be an even number >= 2")
+        ratio = self.cells // self.coarse
+        if self.cells % self.coarse or ratio & (ratio - 1):
+            raise ValueError("cells must be coarse times a power of two")
+
+
+@dataclass(frozen=True)
+class ArmCertificate:
+    """The verdict for one arm: ``infeasible`` is a proof; ``False`` proves nothing."""
+
+    arm: str
+    infeasible: bool
+    kept_capsules: tuple[str, ...]
+    cells: int  # cubes per 2 pi at the finest level
+    blocked_fraction: float  # of the finest cubes of one period
+    evaluated: int  # cube centres evaluated over all levels
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def positional_capsules(arm: ArmModel, tol: float = 1e-9) -> list[int]:
+    """Indices of the capsules whose world geometry depends on joints 1-3 only."""
+    keep = []
+    rng = np.random.default_rng(0)
+    q = np.zeros((4, DOF))
+    q[:, :POSITIONAL_JOINTS] = rng.uniform(-1, 1, POSITIONAL_JOINTS)
+    q[:, POSITIONAL_JOINTS:] = rng.uniform(-math.pi, math.pi, (4, DOF - POSITIONAL_JOINTS))
+    from .kinematics import forward_kinematics
+    poses = forward_kinematics(arm, np.eye(4), q).poses  # (4, 7, 4, 4)
+    for i, cap in enumerate(arm.capsules):
+        ends = [poses[:, cap.joint, :3, :3] @ p + poses[:, cap.joint, :3, 3] for p in (cap.p0, cap.p1)]
+        if all(np.max(np.abs(e - e[0])) <= tol for e in ends):
+            keep.append(i)
+    return keep
+
+
+def reduced_arm(arm: ArmModel) -> ArmModel:
+    """The arm with only its positional capsules (and the self pairs among them)."""
+    keep = positional_capsules(arm)
+    remap = {old: new for new, old in enumerate(keep)}
+    pairs = [(remap[a], remap[b]) for a, b in arm.self_pairs if a in remap and b in remap]
+    return dataclasses.replace(arm, capsules=tuple(arm.capsules[k] for k in keep),
+                               self_pairs=np.array(pairs, dtype=int).reshape(-1, 2))
+
+
+def displacement_bounds(arm: ArmModel) -> np.ndarray:
+    """(C, 3): how far capsule c's axis can move per radian of joint m (m = pan, lift, elbow)
+    -- the sum of rigid link offsets from joint m's origin to the farthest axis end."""
+    offsets = np.linalg.norm(np.asarray(arm.joint_placements)[:, :3, 3], axis=1)  # frame i -> i+1
+    out = np.zeros((len(arm.capsules), POSITIONAL_JOINTS))
+    for c, cap in enumerate(arm.capsules):
+        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
+        for m in range(1, min(cap.joint, POSITIONAL_JOINTS) + 1):
+            out[c, m - 1] = offsets[m:cap.joint].sum() + reach
+    return out
+
+
+def _alone(problem: Problem, arm_index: int, arm: ArmModel) -> Problem:
+    data = problem.to_dict()
+    data["arms"] = [data["arms"][arm_index]]
+    return parse_problem(data, robot=arm)
+
+
+def _margins(cell: CellCollision, move: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-entry distance change bound per unit of cube half-width: self (K,), env (E,)."""
+    self_m = move[cell.self_pairs[:, 0]] + move[cell.self_pairs[:, 1]]
+    n_other = len(cell.env_others)
+    env_m = np.repeat(move[cell.moving], n_other)
+    return self_m, env_m
+
+
+def _classify(cell: CellCollision, centres: np.ndarray, half: float, clearance: float,
+              margins: tuple[np.ndarray, np.ndarray], chunk: int) -> np.ndarray:
+    """Per cube centre (M, 3): 0 clear, 1 blocked, 2 undecided."""
+    self_m, env_m = half * margins[0], half * margins[1]
+    exact = clearance + max(self_m.max(initial=0.0), env_m.max(initial=0.0)) + 1e-3
+    out = np.empty(len(centres), dtype=np.int8)
+    for lo in range(0, len(centres), chunk):
+        c = centres[lo:lo + chunk]
+        q = np.zeros((len(c), 1, DOF))
+        q[:, 0, :POSITIONAL_JOINTS] = c
+        dist = cell.evaluate(q, gradients=False, exact_below=exact)
+        d_self = dist.self_.d.reshape(len(c), -1)
+        d_env = dist.env.d.reshape(len(c), -1)
+        blocked = (np.any(d_self < clearance - self_m, axis=1)
+                   | np.any(d_env < clearance - env_m, axis=1))
+        clear = (np.all(d_self > clearance + self_m, axis=1)
+                 & np.all(d_env > clearance + env_m, axis=1))
+        out[lo:lo + len(c)] = np.where(blocked, 1, np.where(clear, 0, 2))
+    return out
+
+
+def blocked_cubes(cell: CellCollision, move: np.ndarray, settings: CertificateSettings
+                  ) -> tuple[np.ndarray, int]:
+    """Blocked cubes of one period [-pi, pi)^3 at the finest level (cells^3 bool), evaluations."""
+    margins = _margins(cell, move)
+    n = settings.coarse
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    blocked_idx: list[tuple[np.ndarray, int]] = []  # (cube indices, level size)
+    evaluated = 0
+    while True:
+        size = 2 * math.pi / n
+        verdict = _classify(cell, -math.pi + (idx + 0.5) * size, size / 2, settings.clearance,
+                            margins, settings.chunk)
+        evaluated += len(idx)
+        blocked_idx.append((idx[verdict == 1], n))
+        undecided = idx[verdict == 2]
+        if n == settings.cells or not len(undecided):
+            break
+        children = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        idx = (2 * undecided[:, None, :] + children[None]).reshape(-1, 3)
+        n *= 2
+    fine = np.zeros((settings.cells,) * 3, dtype=np.bool_)
+    for cubes, level in blocked_idx:
+        k = settings.cells // level
+        at_level = np.zeros((level,) * 3, dtype=np.bool_)
+        at_level[cubes[:, 0], cubes[:, 1], cubes[:, 2]] = True
+        fine |= at_level.repeat(k, 0).repeat(k, 1).repeat(k, 2)
+    return fine, evaluated
+
+
+@njit(cache=True)
+def _reachable(blocked: np.ndarray, start: np.ndarray, goal: np.ndarray) -> bool:
+    """Is the goal cube reachable from the start cube through unblocked cubes (26-neighbours)
+    on the tiled ranges pan, lift in [-2 pi, 2 pi) (2n cubes), elbow in [-pi, pi) (n)?"""
+    n = blocked.shape[0]
+    dims = (2 * n, 2 * n, n)
+    half = n // 2
+    visited = np.zeros((2 * n, 2 * n, n), dtype=np.bool_)
+    stack = np.empty((1 << 20, 3), dtype=np.int32)
+    top = 0
+    stack[0, 0], stack[0, 1], stack[0, 2] = start[0], start[1], start[2]
+    visited[start[0], start[1], start[2]] = True
+    top = 1
+    while top > 0:
+        top -= 1
+        i, j, k = stack[top, 0], stack[top, 1], stack[top, 2]
+        if i == goal[0] and j == goal[1] and k == goal[2]:
+            return True
+        for di in (-1, 0, 1):
+            a = i + di
+            if a < 0 or a >= dims[0]:
+                continue
+            for dj in (-1, 0, 1):
+                b = j + dj
+                if b < 0 or b >= dims[1]:
+                    continue
+                for dk in (-1, 0, 1):
+                    c = k + dk
+                    if c < 0 or c >= dims[2] or visited[a, b, c]:
+                        continue
+                    if blocked[(a + half) % n, (b + half) % n, c]:
+                        continue
+                    visited[a, b, c] = True
+                    if top == stack.shape[0]:
+                        grown = np.empty((2 * stack.shape[0], 3), dtype=np.int32)
+                        grown[:top] = stack[:top]
+                        stack = grown
+                    stack[top, 0], stack[top, 1], stack[top, 2] = a, b, c
+                    top += 1
+    return False
+
+
+def _tiled_index(q: np.ndarray, n: int) -> np.ndarray:
+    """Cube of joint values (pan, lift, elbow) on the tiled ranges."""
+    size = 2 * math.pi / n
+    lo = np.array([-2 * math.pi, -2 * math.pi, -math.pi])
+    top = np.array([2 * n - 1, 2 * n - 1, n - 1])
+    return np.clip(np.floor((np.asarray(q[:POSITIONAL_JOINTS]) - lo) / size), 0, top).astype(np.int32)
+
+
+def certify_arm(problem: Problem, arm_index: int,
+                settings: CertificateSettings = CertificateSettings()) -> ArmCertificate:
+    """Try to prove that arm ``arm_index`` cannot move from its start to its goal."""
+    started = time.perf_counter()
+    arm = reduced_arm(problem.robot)
+    cell = CellCollision(_alone(problem, arm_index, arm))
+    move = displacement_bounds(arm).sum(axis=1)  # per capsule, per radian of every joint at once
+    blocked, evaluated = blocked_cubes(cell, move, settings)
+    spec = problem.arms[arm_index]
+    start, goal = (_tiled_index(q, settings.cells) for q in (spec.start, spec.goal))
+    half = settings.cells // 2
+    for where, cube in (("start", start), ("goal", goal)):
+        if blocked[(cube[0] + half) % settings.cells, (cube[1] + half) % settings.cells, cube[2]]:
+            raise ValueError(f"{spec.name}: the {where} configuration itself is closer than "
+                             f"{settings.clearance} m to something")
+    infeasible = not _reachable(blocked, start, goal)
+    return ArmCertificate(arm=spec.name, infeasible=infeasible,
+                          kept_capsules=tuple(c.name for c in arm.capsules), cells=settings.cells,
+                          blocked_fraction=float(blocked.mean()), evaluated=evaluated,
+                          seconds=time.perf_counter() - started)
+
+
+def certify_problem(problem: Problem, settings: CertificateSettings = CertificateSettings()
+                    ) -> list[ArmCertificate]:
+    """Every arm's certificate; the problem is infeasible when any arm's is."""
+    return [certify_arm(problem, i, settings) for i in range(problem.n_arms)]

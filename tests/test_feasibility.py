@@ -1,0 +1,120 @@
+"""Certified infeasibility (planner.feasibility): the relaxation keeps only geometry that does
+not depend on the wrist, every cube it calls blocked really is blocked everywhere inside, the
+reachability search is 26-connected over the tiled joint ranges, solvable problems are never
+certified, and a benchmark instance no planner solves is certified for one arm."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.collision import CellCollision
+from planner.feasibility import (CertificateSettings, _alone, _reachable, _tiled_index,
+                                 blocked_cubes, certify_arm, certify_problem,
+                                 displacement_bounds, reduced_arm)
+from planner.problem import load_problem
+from planner.robot import DOF, load_arm_model
+from planner.scenarios import generate_instance
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_reduced_ur5e_keeps_the_capsules_the_wrist_does_not_move():
+    arm = reduced_arm(load_arm_model())
+    assert [c.name for c in arm.capsules] == ["base", "shoulder", "upper_arm", "elbow",
+                                              "forearm", "wrist_1"]
+    names = [(arm.capsules[a].name, arm.capsules[b].name) for a, b in arm.self_pairs]
+    assert ("base", "forearm") in names and ("upper_arm", "wrist_1") in names
+    bounds = displacement_bounds(arm)
+    assert np.all(bounds[0] == 0)  # the base never moves
+    assert np.all(bounds[:, 0] >= bounds[:, 1]) and np.all(bounds[:, 1] >= bounds[:, 2])
+
+
+def test_displacement_bounds_hold_for_random_motions():
+    """Moving (pan, lift, elbow) by at most h moves no kept capsule end further than the bound."""
+    arm = reduced_arm(load_arm_model())
+    cell = CellCollision(_alone(load_problem(ROOT / "configs/problems/dual_ur5e_cross.toml"), 0, arm))
+    rng = np.random.default_rng(1)
+    h = 0.05
+    q = np.zeros((500, 1, DOF))
+    q[:, 0, :3] = rng.uniform(-math.pi, math.pi, (500, 3))
+    moved = q.copy()
+    moved[:, 0, :3] += rng.uniform(-h, h, (500, 3))
+    bound = h * displacement_bounds(arm).sum(axis=1)
+    before, after = cell.capsule_axes(q), cell.capsule_axes(moved)
+    for end in (0, 1):  # both ends of every capsule axis
+        shift = np.linalg.norm(after[end] - before[end], axis=-1)[:, 0]  # (500, C)
+        assert np.all(shift <= bound[None] + 1e-9)
+
+
+def test_blocked_cubes_are_blocked_everywhere_inside():
+    problem = generate_instance("cell_obs", 4)
+    arm = reduced_arm(problem.robot)
+    cell = CellCollision(_alone(problem, 1, arm))
+    settings = CertificateSettings(coarse=8, cells=64)
+    blocked, evaluated = blocked_cubes(cell, displacement_bounds(arm).sum(axis=1), settings)
+    assert evaluated > 8 ** 3 and 0.2 < blocked.mean() < 0.9
+    rng = np.random.default_rng(2)
+    size = 2 * math.pi / settings.cells
+    cubes = np.argwhere(blocked)
+    pick = cubes[rng.choice(len(cubes), 4000)]
+    q = np.zeros((len(pick), 1, DOF))
+    q[:, 0, :3] = -math.pi + (pick + rng.uniform(0, 1, pick.shape)) * size
+    dist = cell.evaluate(q, gradients=False)
+    closest = np.minimum(dist.self_.d.reshape(len(q), -1).min(axis=1),
+                         dist.env.d.reshape(len(q), -1).min(axis=1))
+    assert np.all(closest < settings.clearance)
+
+
+def _grid(n=8):
+    return np.zeros((n, n, n), dtype=np.bool_)
+
+
+def test_reachability_walls_holes_corners_and_tiling():
+    n = 8
+    start, goal = np.array([1, 8, 2], np.int32), np.array([6, 8, 2], np.int32)
+    assert _reachable(_grid(n), start, goal)
+    wall = _grid(n)
+    wall[(4 + n // 2) % n] = True  # pan index 4 of the tiled range, repeated at 12
+    assert not _reachable(wall, start, goal)
+    corner = wall.copy()
+    corner[(4 + n // 2) % n, 0, 0] = False  # a hole touching the lift/elbow range ends
+    assert _reachable(corner, start, goal)
+    # two walls of blocked cubes meeting only at a corner leave a diagonal passage (26-connected)
+    diag = _grid(n)
+    diag[(4 + n // 2) % n, :, :] = True
+    diag[(4 + n // 2) % n, (3 + n // 2) % n, 5] = False
+    assert _reachable(diag, start, goal)
+    # the elbow range does not wrap: blocking its middle cuts -pi..0 from 0..pi
+    elbow_wall = _grid(n)
+    elbow_wall[:, :, 4] = True
+    assert not _reachable(elbow_wall, np.array([3, 3, 1], np.int32), np.array([3, 3, 6], np.int32))
+    # pan wraps geometrically: a wall at base index k blocks tiled index k + n/2 and k - n/2
+    assert _tiled_index(np.array([-2 * math.pi + 1e-9, 1e-9, 1e-9]), n).tolist() == [0, n, n // 2]
+    assert _tiled_index(np.array([2 * math.pi, 2 * math.pi, math.pi]), n).tolist() == [2 * n - 1, 2 * n - 1, n - 1]
+
+
+def test_solvable_problem_is_not_certified():
+    problem = load_problem(ROOT / "configs/problems/dual_ur5e_cross.toml")
+    certificates = certify_problem(problem, CertificateSettings(cells=128))
+    assert [c.infeasible for c in certificates] == [False, False]
+
+
+def test_unsolved_benchmark_instance_is_certified_for_one_arm():
+    """cell_obs instance 4 (seed 0): no planner of the benchmark solved it; its arm a1 alone,
+    without its wrist links 2-3, cannot get from start to goal."""
+    problem = generate_instance("cell_obs", 4)
+    cert = certify_arm(problem, 1, CertificateSettings(cells=256))
+    assert cert.infeasible and cert.arm == "a1"
+    assert cert.kept_capsules[-1] == "wrist_1"
+    assert certify_arm(problem, 0, CertificateSettings(cells=128)).infeasible is False
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError):
+        CertificateSettings(coarse=3)
+    with pytest.raises(ValueError):
+        CertificateSettings(coarse=32, cells=96)
