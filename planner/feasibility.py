@@ -14,8 +14,9 @@ exists. ``certify_arm`` looks for a proof that it does not, sound by constructio
   clearance by more than the most its distance can change inside the cube. That bound: a
   rotation by at most ``h`` of joint m moves a point by at most ``h`` times its distance from
   joint m's axis, and that distance is at most the sum of the rigid link offsets from joint m's
-  origin to the point (``displacement_bounds``), whatever the other joints do; a pair's
-  distance changes by at most the sum of both bodies' displacements. Cubes that are neither
+  origin to the point (``displacement_bounds``), whatever the other joints do; a pair with an
+  obstacle or the floor changes its distance by at most its link's displacement, a self pair by
+  what the joints between its two links move it. Cubes that are neither
   blocked nor certainly clear are split in 8 (down to ``cells`` per 2 pi), and a cube still
   undecided at the finest level counts as free.
 * **Connectivity.** Over the joints' whole ranges (pan and lift +-2 pi, the elbow +-pi; the
@@ -41,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from .collision import CellCollision
+from .kinematics import axis_reach_bounds, forward_kinematics
 from .problem import Problem, parse_problem
 from .robot import DOF, ArmModel
 
@@ -85,7 +87,6 @@ def positional_capsules(arm: ArmModel, tol: float = 1e-9) -> list[int]:
     q = np.zeros((4, DOF))
     q[:, :POSITIONAL_JOINTS] = rng.uniform(-1, 1, POSITIONAL_JOINTS)
     q[:, POSITIONAL_JOINTS:] = rng.uniform(-math.pi, math.pi, (4, DOF - POSITIONAL_JOINTS))
-    from .kinematics import forward_kinematics
     poses = forward_kinematics(arm, np.eye(4), q).poses  # (4, 7, 4, 4)
     for i, cap in enumerate(arm.capsules):
         ends = [poses[:, cap.joint, :3, :3] @ p + poses[:, cap.joint, :3, 3] for p in (cap.p0, cap.p1)]
@@ -105,14 +106,9 @@ def reduced_arm(arm: ArmModel) -> ArmModel:
 
 def displacement_bounds(arm: ArmModel) -> np.ndarray:
     """(C, 3): how far capsule c's axis can move per radian of joint m (m = pan, lift, elbow)
-    -- the sum of rigid link offsets from joint m's origin to the farthest axis end."""
-    offsets = np.linalg.norm(np.asarray(arm.joint_placements)[:, :3, 3], axis=1)  # frame i -> i+1
-    out = np.zeros((len(arm.capsules), POSITIONAL_JOINTS))
-    for c, cap in enumerate(arm.capsules):
-        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
-        for m in range(1, min(cap.joint, POSITIONAL_JOINTS) + 1):
-            out[c, m - 1] = offsets[m:cap.joint].sum() + reach
-    return out
+    -- the rigid link offsets from joint m's origin to the farthest axis end, summed
+    (``kinematics.axis_reach_bounds``)."""
+    return axis_reach_bounds(arm)[:, :POSITIONAL_JOINTS]
 
 
 def _alone(problem: Problem, arm_index: int, arm: ArmModel) -> Problem:
@@ -121,11 +117,16 @@ def _alone(problem: Problem, arm_index: int, arm: ArmModel) -> Problem:
     return parse_problem(data, robot=arm)
 
 
-def _margins(cell: CellCollision, move: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-entry distance change bound per unit of cube half-width: self (K,), env (E,)."""
-    self_m = move[cell.self_pairs[:, 0]] + move[cell.self_pairs[:, 1]]
-    n_other = len(cell.env_others)
-    env_m = np.repeat(move[cell.moving], n_other)
+def _margins(cell: CellCollision, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-entry bound on the distance change per radian of cube half-width: self (K,), env (E,).
+    A self pair moves relative to itself only through the joints between its two links."""
+    a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
+    lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
+    hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
+    cols = np.arange(POSITIONAL_JOINTS)[None, :]
+    between = (cols >= cell.joint[lo][:, None]) & (cols < cell.joint[hi][:, None])
+    self_m = (reach[hi] * between).sum(axis=1)
+    env_m = np.repeat(reach[cell.moving].sum(axis=1), len(cell.env_others))
     return self_m, env_m
 
 
@@ -150,33 +151,47 @@ def _classify(cell: CellCollision, centres: np.ndarray, half: float, clearance: 
     return out
 
 
-def blocked_cubes(cell: CellCollision, move: np.ndarray, settings: CertificateSettings
-                  ) -> tuple[np.ndarray, int]:
-    """Blocked cubes of one period [-pi, pi)^3 at the finest level (cells^3 bool), evaluations."""
-    margins = _margins(cell, move)
+CLEAR, BLOCKED, UNDECIDED = 0, 1, 2
+
+
+def cube_states(cell: CellCollision, reach: np.ndarray, settings: CertificateSettings
+                ) -> tuple[np.ndarray, int]:
+    """Every finest cube of one period [-pi, pi)^3 (cells^3 int8): CLEAR (every configuration
+    inside keeps the clearance), BLOCKED (none does) or UNDECIDED; and the centres evaluated."""
+    margins = _margins(cell, reach)
     n = settings.coarse
     idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    blocked_idx: list[tuple[np.ndarray, int]] = []  # (cube indices, level size)
+    decided: list[tuple[np.ndarray, np.ndarray, int]] = []  # (cubes, verdicts, level size)
     evaluated = 0
+    children = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
     while True:
         size = 2 * math.pi / n
         verdict = _classify(cell, -math.pi + (idx + 0.5) * size, size / 2, settings.clearance,
                             margins, settings.chunk)
         evaluated += len(idx)
-        blocked_idx.append((idx[verdict == 1], n))
-        undecided = idx[verdict == 2]
-        if n == settings.cells or not len(undecided):
+        last = n == settings.cells
+        keep = np.ones(len(idx), bool) if last else verdict != UNDECIDED
+        decided.append((idx[keep], verdict[keep], n))
+        undecided = idx[verdict == UNDECIDED]
+        if last or not len(undecided):
             break
-        children = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
         idx = (2 * undecided[:, None, :] + children[None]).reshape(-1, 3)
         n *= 2
-    fine = np.zeros((settings.cells,) * 3, dtype=np.bool_)
-    for cubes, level in blocked_idx:
+    fine = np.full((settings.cells,) * 3, UNDECIDED, dtype=np.int8)
+    for cubes, verdicts, level in decided:
         k = settings.cells // level
-        at_level = np.zeros((level,) * 3, dtype=np.bool_)
-        at_level[cubes[:, 0], cubes[:, 1], cubes[:, 2]] = True
-        fine |= at_level.repeat(k, 0).repeat(k, 1).repeat(k, 2)
+        at_level = np.full((level,) * 3, -1, dtype=np.int8)
+        at_level[cubes[:, 0], cubes[:, 1], cubes[:, 2]] = verdicts
+        up = at_level.repeat(k, 0).repeat(k, 1).repeat(k, 2)
+        fine = np.where(up >= 0, up, fine)
     return fine, evaluated
+
+
+def blocked_cubes(cell: CellCollision, reach: np.ndarray, settings: CertificateSettings
+                  ) -> tuple[np.ndarray, int]:
+    """The BLOCKED cubes of ``cube_states`` (cells^3 bool) and the centres evaluated."""
+    states, evaluated = cube_states(cell, reach, settings)
+    return states == BLOCKED, evaluated
 
 
 @njit(cache=True)
@@ -235,8 +250,7 @@ def certify_arm(problem: Problem, arm_index: int,
     started = time.perf_counter()
     arm = reduced_arm(problem.robot)
     cell = CellCollision(_alone(problem, arm_index, arm))
-    move = displacement_bounds(arm).sum(axis=1)  # per capsule, per radian of every joint at once
-    blocked, evaluated = blocked_cubes(cell, move, settings)
+    blocked, evaluated = blocked_cubes(cell, displacement_bounds(arm), settings)
     spec = problem.arms[arm_index]
     start, goal = (_tiled_index(q, settings.cells) for q in (spec.start, spec.goal))
     half = settings.cells // 2

@@ -105,3 +105,16 @@ def point_jacobian_dot(axes: np.ndarray, origins: np.ndarray, joint: np.ndarray,
                        point: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """``point_rates`` from joint axes and origins (..., 6, 3) instead of Plucker moments."""
     return point_rates(axes, cross(axes, origins), joint, point, direction)
+
+
+def axis_reach_bounds(arm: ArmModel) -> np.ndarray:
+    """R (C, 6): bound on the distance from joint j's axis to capsule c's axis, any configuration
+    (0 where joint j does not move capsule c)."""
+    steps = [float(np.linalg.norm(arm.joint_placements[k][:3, 3])) for k in range(DOF)]
+    R = np.zeros((len(arm.capsules), DOF))
+    for c, cap in enumerate(arm.capsules):
+        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
+        for j in range(cap.joint - 1, -1, -1):
+            R[c, j] = reach
+            reach += steps[j]
+    return R

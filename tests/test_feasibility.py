@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from planner.collision import CellCollision
-from planner.feasibility import (CertificateSettings, _alone, _reachable, _tiled_index,
-                                 blocked_cubes, certify_arm, certify_problem,
+from planner.feasibility import (BLOCKED, CLEAR, CertificateSettings, _alone, _reachable,
+                                 _tiled_index, cube_states, certify_arm, certify_problem,
                                  displacement_bounds, reduced_arm)
 from planner.problem import load_problem
 from planner.robot import DOF, load_arm_model
@@ -50,23 +50,28 @@ def test_displacement_bounds_hold_for_random_motions():
         assert np.all(shift <= bound[None] + 1e-9)
 
 
-def test_blocked_cubes_are_blocked_everywhere_inside():
+def test_blocked_and_clear_cubes_hold_everywhere_inside():
     problem = generate_instance("cell_obs", 4)
     arm = reduced_arm(problem.robot)
     cell = CellCollision(_alone(problem, 1, arm))
     settings = CertificateSettings(coarse=8, cells=64)
-    blocked, evaluated = blocked_cubes(cell, displacement_bounds(arm).sum(axis=1), settings)
-    assert evaluated > 8 ** 3 and 0.2 < blocked.mean() < 0.9
+    states, evaluated = cube_states(cell, displacement_bounds(arm), settings)
+    assert evaluated > 8 ** 3
     rng = np.random.default_rng(2)
     size = 2 * math.pi / settings.cells
-    cubes = np.argwhere(blocked)
-    pick = cubes[rng.choice(len(cubes), 4000)]
-    q = np.zeros((len(pick), 1, DOF))
-    q[:, 0, :3] = -math.pi + (pick + rng.uniform(0, 1, pick.shape)) * size
-    dist = cell.evaluate(q, gradients=False)
-    closest = np.minimum(dist.self_.d.reshape(len(q), -1).min(axis=1),
-                         dist.env.d.reshape(len(q), -1).min(axis=1))
-    assert np.all(closest < settings.clearance)
+    for state in (BLOCKED, CLEAR):
+        cubes = np.argwhere(states == state)
+        assert 0.05 < len(cubes) / states.size < 0.9
+        pick = cubes[rng.choice(len(cubes), 4000)]
+        q = np.zeros((len(pick), 1, DOF))
+        q[:, 0, :3] = -math.pi + (pick + rng.uniform(0, 1, pick.shape)) * size
+        dist = cell.evaluate(q, gradients=False)
+        closest = np.minimum(dist.self_.d.reshape(len(q), -1).min(axis=1),
+                             dist.env.d.reshape(len(q), -1).min(axis=1))
+        if state == BLOCKED:
+            assert np.all(closest < settings.clearance)
+        else:
+            assert np.all(closest > settings.clearance)
 
 
 def _grid(n=8):

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..collision import CellCollision
+from ..kinematics import axis_reach_bounds
 from ..plan import Plan
 from ..problem import Problem
 from ..robot import DOF
@@ -72,19 +73,6 @@ class CheckStats:
                 if batched > 0 else None}
 
 
-def _reach_bounds(arm) -> np.ndarray:
-    """R (C, 6): bound on the distance from joint j's axis to capsule c's axis, any configuration
-    (0 where joint j does not move capsule c)."""
-    steps = [float(np.linalg.norm(arm.joint_placements[k][:3, 3])) for k in range(DOF)]
-    R = np.zeros((len(arm.capsules), DOF))
-    for c, cap in enumerate(arm.capsules):
-        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
-        for j in range(cap.joint - 1, -1, -1):
-            R[c, j] = reach
-            reach += steps[j]
-    return R
-
-
 class MotionChecker:
     """Margin checks of configurations and proven checks of straight segments for one cell."""
 
@@ -96,7 +84,7 @@ class MotionChecker:
         self.margin, self.target_motion, self.min_interval = margin, target_motion, min_interval
         self.n = problem.n_arms
         self.stats = CheckStats()
-        R = _reach_bounds(problem.robot)
+        R = axis_reach_bounds(problem.robot)
         self.R = R
         # self pairs: relative motion only through the joints between the two links
         a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
