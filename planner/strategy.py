@@ -12,8 +12,10 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
    constant accelerations: ``timing.retime_smooth``), and its controls are the game's initial
    strategy, refined for ``warm_iterations`` iterations. The game keeps the path's homotopy
    class (which side of each obstacle and of each other the arms pass) and shortens and smooths
-   it. Up to ``warm_starts`` sampling paths (different seeds, so possibly other homotopies) are
-   tried in turn.
+   it. Sampling paths with different seeds (so possibly other homotopies) are tried in turn
+   until one refines to a valid plan or the time limit is reached (``warm_starts``: a fixed
+   number instead); every second one samples the whole joint range rather than a box around
+   start and goal, for motions that must swing a joint the long way round.
 3. ``rrt-smoothed`` / ``rrt-polyline`` -- when the refinement does not validate either: the
    sampling path itself, timed within the limits -- smoothly (``rrt-smoothed``) when that
    motion validates, else rest-to-rest along every segment (``rrt-polyline``, exactly the
@@ -39,6 +41,7 @@ the solver itself is unchanged.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
@@ -61,7 +64,9 @@ class StrategyOptions:
     game_iterations: int = 50  # stage 1, per default initialization
     game_time_share: float = 0.5  # stage 1 ends by this share of time_limit (room for sampling)
     warm_iterations: int = 60  # stage 2, per sampling path (0: no refinement, stage 3 directly)
-    warm_starts: int = 1  # sampling paths tried (seeds 0, 1, ...)
+    # Sampling paths tried (seeds 0, 1, ...); None: until the time limit. Every other one
+    # samples the whole joint range instead of ``sampling.padding`` around start and goal.
+    warm_starts: int | None = None
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
     time_limit: float = 120.0  # s, all stages together (set-up included)
     guide: bool = True  # grow the sampling trees along the game's failed trajectories first
@@ -186,11 +191,14 @@ class StrategyPlanner:
                 break
         first = max(attempts, key=lambda a: (a.success, _validation_rank(a)))
         result, fallback = first, None
-        for salt in range(o.warm_starts):
-            if result.success or self.remaining() <= 0:
+        salts = range(o.warm_starts) if o.warm_starts is not None else itertools.count()
+        for salt in salts:
+            # A valid plan ends the search: refined, or else the first valid sampling path.
+            if result.success or (fallback is not None and fallback.success) or self.remaining() <= 0:
                 break
             t0 = time.perf_counter()
-            settings = replace(o.sampling, time_limit=min(o.sampling.time_limit, self.remaining()))
+            settings = replace(o.sampling, time_limit=min(o.sampling.time_limit, self.remaining()),
+                               padding=o.sampling.padding if salt % 2 == 0 else None)
             path = sample_path(self.problem, self.checker, salt=salt, settings=settings,
                                guides=tuple(a.q for a in attempts) if o.guide else ())
             if path is None:
@@ -208,7 +216,7 @@ class StrategyPlanner:
                 if refined.success:
                     result = refined
                     break
-            if fallback is None:
+            if fallback is None or not fallback.success:
                 fallback = self._sampled_plan(path)
         if not result.success and fallback is not None and fallback.success:
             result = fallback
