@@ -202,8 +202,11 @@ class StrategyPlanner:
             path = sample_path(self.problem, self.checker, salt=salt, settings=settings,
                                guides=tuple(a.q for a in attempts) if o.guide else ())
             if path is None:
+                where = ("the whole joint range" if settings.padding is None
+                         else f"{settings.padding:.2f} rad around start and goal")
                 self.stages.append(StageRecord("rrt", 0, time.perf_counter() - t0, False,
-                                               f"no sampling path within {settings.time_limit:.1f} s",
+                                               f"no sampling path within {settings.time_limit:.1f} s"
+                                               f" (samples from {where})",
                                                self.problem.horizon))
                 continue
             try:

@@ -99,11 +99,18 @@ def test_sampling_is_repeatable_per_problem_and_clear(stuck):
 
 def test_no_sampling_path_leaves_the_best_game_plan_unsolved(stuck):
     """When nothing validates, the plan says so: unsuccessful, with every stage recorded."""
-    options = StrategyOptions(game_iterations=1,
+    options = StrategyOptions(game_iterations=1, time_limit=4.0,
                               sampling=replace(SamplingSettings(), time_limit=1e-3))
     planner = StrategyPlanner(stuck, options)
     result = planner.plan()
     assert not result.success
     assert result.route in ("ilq:straight", "ilq:retract")
-    routes = [s["route"] for s in result.validation["strategy"]["stages"]]
+    stages = result.validation["strategy"]["stages"]
+    routes = [s["route"] for s in stages]
     assert routes[:2] == ["ilq:straight", "ilq:retract"] and routes[2] == "rrt"
+    # sampling is retried with new seeds until the time limit, alternating the sampling region
+    tries = [s["message"] for s in stages if s["route"] == "rrt"]
+    assert len(tries) >= 4
+    assert "around start and goal" in tries[0] and "whole joint range" in tries[1]
+    assert "around start and goal" in tries[2]
+    assert 4.0 <= result.planning_time_s < 10.0  # it stops at the limit (one last try may overrun)
