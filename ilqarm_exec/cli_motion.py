@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -359,6 +360,17 @@ def add_bench_exec(subparsers) -> None:
     p.set_defaults(func=cmd_bench_exec)
 
 
+def _steal_s() -> float | None:
+    """Time the hypervisor ran something else while this VM's CPUs were runnable (s, all CPUs
+    summed; /proc/stat's steal field, USER_HZ resolution), None where it is not reported."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def cmd_bench_exec(args) -> int:
     import numpy as np
 
@@ -385,6 +397,7 @@ def cmd_bench_exec(args) -> int:
     port = args.port or zenoh_session.free_port()
     results: dict[str, list] = {m: [] for m in modes}
     gaps_ms: dict[str, list] = {m: [] for m in modes}
+    stolen: dict[str, list] = {m: [] for m in modes}
     failed = EXIT_OK
     recorded: list[dict] = []
     total = args.runs * len(modes)
@@ -407,6 +420,7 @@ def cmd_bench_exec(args) -> int:
             gap = _GapTap()  # the longest pause between commands, with and without recording
             link.observer = executor.observer = gap if recorder is None else _Tee(gap, recorder)
             res = None
+            steal_before = _steal_s()
             try:
                 res = executor.execute(plan, goal=plan.goal)
             finally:
@@ -416,9 +430,13 @@ def cmd_bench_exec(args) -> int:
                         recorder.end_execution(res)
                     summary = recorder.close()
                     recorded.append(summary)
+            steal_after = _steal_s()
             results[mode].append(res)
             gaps_ms[mode].append(gap.max_gap_ns / 1e6)
             extra = f", longest pause between commands {gap.max_gap_ns / 1e6:.1f} ms"
+            if steal_before is not None and steal_after is not None:
+                stolen[mode].append(steal_after - steal_before)
+                extra += f", hypervisor steal {1e3 * (steal_after - steal_before):.0f} ms"
             if recorder is not None:
                 extra += (f", recorded {summary['message_total']} messages "
                           f"({summary['recorder']['dropped']} dropped), "
@@ -458,6 +476,9 @@ def cmd_bench_exec(args) -> int:
     row("max tracking error (commanded vs measured)",
         lambda rs: f"{max(max(r.max_tracking_error) for r in rs):.4f} rad")
     row("max final error", lambda rs: f"{max(max(r.final_error) for r in rs):.5f} rad")
+    if all(stolen[m] for m in modes):
+        print("| CPU time stolen by the hypervisor (both vCPUs, all runs) | " + " | ".join(
+            f"{1e3 * sum(stolen[m]):.0f} ms" for m in modes) + " |")
     if recorded:
         rates = [s["mcap_bytes_per_s_execution"] or 0.0 for s in recorded]
         msgs = [s["message_total"] / s["durations_s"]["execution"] for s in recorded

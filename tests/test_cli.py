@@ -204,3 +204,16 @@ def test_self_collision_classification(issue, is_self):
     from planner.bench import _contact_is_self
 
     assert _contact_is_self({"collision_free": False, "issues": [issue]}) is is_self
+
+
+def test_bench_exec_prints_its_table(tmp_path):
+    """One execution of the default problem on an embedded PyBullet cell: the figures the
+    executor benchmark reports, with the hypervisor's steal time next to the misses."""
+    r = ilqarm("bench-exec", "--runs", "1", "--record", "off", cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "run 1/1 (recording off): succeeded" in r.stdout
+    for row in ("| deadline misses |", "| command latency executor -> adapter p50",
+                "| max final error |", "| CPU time stolen by the hypervisor"):
+        assert row in r.stdout, row
+    final = [line for line in r.stdout.splitlines() if line.startswith("| max final error |")][0]
+    assert float(final.split("|")[2].split()[0]) <= 0.01
