@@ -4,11 +4,13 @@ A benchmark instance is a random start and goal with a collision-free start, goa
 colliding straight line; nothing guarantees that a collision-free motion between them
 exists. ``certify_arm`` looks for a proof that it does not, sound by construction:
 
-* **Relaxation.** Only one arm, alone in the cell (the other arms and their bases removed),
-  and only its capsules that do not move with the wrist joints 4-6 (checked numerically, not
-  by name: on the UR5e that keeps base, shoulder, upper arm, elbow, forearm and wrist 1, whose
-  capsule lies on the wrist-1 axis). Removing bodies only adds free space, so if this arm
-  cannot move from its start to its goal, no motion of the whole cell can.
+* **Relaxation.** Only one arm, with the obstacles and of every other arm only what it
+  occupies whatever it does (``always_occupied``: its base, and the part of its shoulder that
+  every pan angle covers), and of the arm itself only the capsules that do not move with the
+  wrist joints 4-6 (checked numerically, not by name: on the UR5e that keeps base, shoulder,
+  upper arm, elbow, forearm and wrist 1, whose capsule lies on the wrist-1 axis). Removing
+  bodies only adds free space, so if this arm cannot move from its start to its goal, no
+  motion of the whole cell can.
 * **Certified cells.** The remaining geometry depends on (pan, lift, elbow) only. That space
   is cut into cubes; a cube is *blocked* when at its centre some pair is closer than the
   clearance by more than the most its distance can change inside the cube. That bound: a
@@ -44,7 +46,7 @@ from numba import njit
 from .collision import CellCollision
 from .kinematics import axis_reach_bounds, forward_kinematics
 from .problem import Problem, parse_problem
-from .robot import DOF, ArmModel
+from .robot import DOF, ArmModel, base_transform
 
 POSITIONAL_JOINTS = 3  # pan, lift, elbow: what the kept geometry depends on
 
@@ -111,9 +113,47 @@ def displacement_bounds(arm: ArmModel) -> np.ndarray:
     return axis_reach_bounds(arm)[:, :POSITIONAL_JOINTS]
 
 
-def _alone(problem: Problem, arm_index: int, arm: ArmModel) -> Problem:
+def always_occupied(problem: Problem, index: int) -> list[dict]:
+    """Problem-file obstacles inside what every arm but ``index`` occupies in any configuration:
+    for each base capsule with a vertical axis, the cylinder inside it; for each capsule turned
+    by the pan joint only, the ball around the point of the pan axis nearest its axis segment,
+    of the capsule's radius less that distance (every rotation of the capsule contains it)."""
+    arm = problem.robot
+    out = []
+    for k, other in enumerate(problem.arms):
+        if k == index:
+            continue
+        base = base_transform(other.base)
+        for cap in arm.capsules:
+            if cap.joint == 0 and np.allclose(cap.p0[:2], cap.p1[:2]) and cap.length > 0:
+                lo, hi = sorted((cap.p0[2], cap.p1[2]))
+                centre = base[:3, :3] @ np.array([*cap.p0[:2], (lo + hi) / 2]) + base[:3, 3]
+                out.append({"type": "cylinder", "center": centre.tolist(),
+                            "radius": float(cap.radius), "length": float(hi - lo)})
+            elif cap.joint == 1:
+                # frame 1 turns about its z axis through the origin of joint 1's placement
+                origin = arm.joint_placements[0][:3, 3]
+                axis_z = arm.joint_placements[0][:3, 2]
+                a, b = (arm.joint_placements[0][:3, :3] @ p + origin for p in (cap.p0, cap.p1))
+                t = np.linspace(0.0, 1.0, 201)
+                seg = a[None] + t[:, None] * (b - a)[None]
+                along = (seg - origin) @ axis_z
+                radial = np.linalg.norm(seg - origin - along[:, None] * axis_z, axis=1)
+                best = int(np.argmin(radial))
+                spare = cap.radius - radial[best]
+                if spare > 0:
+                    centre_local = origin + along[best] * axis_z
+                    centre = base[:3, :3] @ centre_local + base[:3, 3]
+                    out.append({"type": "sphere", "center": centre.tolist(), "radius": float(spare)})
+    return out
+
+
+def relaxed_problem(problem: Problem, index: int, arm: ArmModel) -> Problem:
+    """Arm ``index`` (as ``arm``: its positional capsules) with the obstacles and the other
+    arms' ``always_occupied`` volumes."""
     data = problem.to_dict()
-    data["arms"] = [data["arms"][arm_index]]
+    data["arms"] = [data["arms"][index]]
+    data["obstacles"] = list(data.get("obstacles", [])) + always_occupied(problem, index)
     return parse_problem(data, robot=arm)
 
 
@@ -249,7 +289,7 @@ def certify_arm(problem: Problem, arm_index: int,
     """Try to prove that arm ``arm_index`` cannot move from its start to its goal."""
     started = time.perf_counter()
     arm = reduced_arm(problem.robot)
-    cell = CellCollision(_alone(problem, arm_index, arm))
+    cell = CellCollision(relaxed_problem(problem, arm_index, arm))
     blocked, evaluated = blocked_cubes(cell, displacement_bounds(arm), settings)
     spec = problem.arms[arm_index]
     start, goal = (_tiled_index(q, settings.cells) for q in (spec.start, spec.goal))

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from planner.collision import CellCollision
-from planner.feasibility import (BLOCKED, CLEAR, CertificateSettings, _alone, _reachable,
-                                 _tiled_index, cube_states, certify_arm, certify_problem,
+from planner.feasibility import (BLOCKED, CLEAR, CertificateSettings, _reachable,
+                                 _tiled_index, always_occupied, cube_states, relaxed_problem, certify_arm, certify_problem,
                                  displacement_bounds, reduced_arm)
 from planner.problem import load_problem
 from planner.robot import DOF, load_arm_model
@@ -36,7 +36,7 @@ def test_reduced_ur5e_keeps_the_capsules_the_wrist_does_not_move():
 def test_displacement_bounds_hold_for_random_motions():
     """Moving (pan, lift, elbow) by at most h moves no kept capsule end further than the bound."""
     arm = reduced_arm(load_arm_model())
-    cell = CellCollision(_alone(load_problem(ROOT / "configs/problems/dual_ur5e_cross.toml"), 0, arm))
+    cell = CellCollision(relaxed_problem(load_problem(ROOT / "configs/problems/dual_ur5e_cross.toml"), 0, arm))
     rng = np.random.default_rng(1)
     h = 0.05
     q = np.zeros((500, 1, DOF))
@@ -53,7 +53,7 @@ def test_displacement_bounds_hold_for_random_motions():
 def test_blocked_and_clear_cubes_hold_everywhere_inside():
     problem = generate_instance("cell_obs", 4)
     arm = reduced_arm(problem.robot)
-    cell = CellCollision(_alone(problem, 1, arm))
+    cell = CellCollision(relaxed_problem(problem, 1, arm))
     settings = CertificateSettings(coarse=8, cells=64)
     states, evaluated = cube_states(cell, displacement_bounds(arm), settings)
     assert evaluated > 8 ** 3
@@ -72,6 +72,32 @@ def test_blocked_and_clear_cubes_hold_everywhere_inside():
             assert np.all(closest < settings.clearance)
         else:
             assert np.all(closest > settings.clearance)
+
+
+def test_always_occupied_volumes_are_inside_the_other_arm_in_any_configuration():
+    problem = generate_instance("cell_obs", 19)
+    volumes = always_occupied(problem, 1)
+    assert [v["type"] for v in volumes] == ["cylinder", "sphere"]  # base, shoulder ball
+    cell = CellCollision(problem)
+    rng = np.random.default_rng(3)
+    q = np.zeros((300, 2, DOF))
+    q[:, 0] = rng.uniform(-2 * math.pi, 2 * math.pi, (300, DOF))
+    w0, w1, _ = cell.capsule_axes(q)
+    a0, a1, radius = w0[:, 0], w1[:, 0], cell.radius  # arm a0's capsules (300, C, 3)
+    for v in volumes:
+        c = np.array(v["center"])
+        if v["type"] == "sphere":
+            d = rng.normal(size=(50, 3))
+            pts = c + v["radius"] * d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0, 1, (50, 1)) ** (1 / 3)
+        else:
+            ang, rad = rng.uniform(0, 2 * math.pi, 50), v["radius"] * np.sqrt(rng.uniform(0, 1, 50))
+            pts = c + np.stack([rad * np.cos(ang), rad * np.sin(ang),
+                                rng.uniform(-v["length"] / 2, v["length"] / 2, 50)], axis=1)
+        for p in pts:  # inside some capsule of a0 in every configuration
+            ab = a1 - a0
+            t = np.clip(np.einsum("mck,mck->mc", p - a0, ab) / np.maximum(np.einsum("mck,mck->mc", ab, ab), 1e-12), 0, 1)
+            gap = np.linalg.norm(p - (a0 + t[..., None] * ab), axis=-1) - radius[None]
+            assert np.all(gap.min(axis=1) <= 1e-9)
 
 
 def _grid(n=8):
