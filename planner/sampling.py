@@ -54,14 +54,13 @@ class SampledPath:
     raw_length: float  # rad (Euclidean in the stacked space), before shortcutting
     search_s: float
     shortcut_s: float
-    method: str = "rrt-connect"  # or "coordinated" (planner.coordination: per-arm paths + schedule)
 
     @property
     def length(self) -> float:
         return polyline_length(self.waypoints)
 
     def summary(self) -> dict:
-        return {"method": self.method, "seed": self.seed, "nodes": self.nodes, "raw_waypoints": self.raw_waypoints,
+        return {"seed": self.seed, "nodes": self.nodes, "raw_waypoints": self.raw_waypoints,
                 "waypoints": len(self.waypoints), "raw_length": round(self.raw_length, 4),
                 "length": round(self.length, 4), "search_s": round(self.search_s, 4),
                 "shortcut_s": round(self.shortcut_s, 4)}
