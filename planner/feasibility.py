@@ -47,13 +47,14 @@ from .collision import CellCollision
 from .kinematics import axis_reach_bounds, forward_kinematics
 from .problem import Problem, parse_problem
 from .robot import DOF, ArmModel, base_transform
+from .solver import PlannerOptions
 
 POSITIONAL_JOINTS = 3  # pan, lift, elbow: what the kept geometry depends on
 
 
 @dataclass(frozen=True)
 class CertificateSettings:
-    clearance: float = 0.01  # m: what a valid motion keeps (the validator's default)
+    clearance: float = PlannerOptions.validation_clearance  # m: what the validator demands
     coarse: int = 32  # cubes per 2 pi at the first level (even)
     cells: int = 512  # cubes per 2 pi at the finest level: coarse * 2^k
     chunk: int = 4096  # configurations per CellCollision.evaluate call
