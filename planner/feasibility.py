@@ -56,7 +56,7 @@ POSITIONAL_JOINTS = 3  # pan, lift, elbow: what the kept geometry depends on
 class CertificateSettings:
     clearance: float = PlannerOptions.validation_clearance  # m: what the validator demands
     coarse: int = 32  # cubes per 2 pi at the first level (even)
-    cells: int = 512  # cubes per 2 pi at the finest level: coarse * 2^k
+    cells: int = 256  # cubes per 2 pi at the finest level: coarse * 2^k
     chunk: int = 4096  # configurations per CellCollision.evaluate call
 
     def __post_init__(self):
