@@ -1,0 +1,61 @@
+"""tools/unsolved.py and tools/bench_table.py --certificates, run as real subprocesses on a
+bench's per-instance records: the unsolved instance is regenerated and proven infeasible,
+and the table leaves it out of the success rate; a certificate for a solved instance is
+refused as the bug it would be."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def record(index: int, variant: str, success: bool) -> dict:
+    """A line of `ilqarm bench --planners ...`'s instances.jsonl."""
+    return {"scenario": "cell_obs", "variant": variant, "index": index,
+            "problem": f"cell_obs-{index:04d}", "n_arms": 2, "success": success, "iterations": 10,
+            "planning_time_s": 0.5, "path_length": 10.0, "straight_line": 9.5, "pl_ratio": 1.05,
+            "collision_free": success, "self_collision": False, "min_distance": 0.02,
+            "converged": success, "message": "", "error": "", "route": "ilq:straight"}
+
+
+def run(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_unsolved_instance_is_certified_and_left_out_of_the_rate(tmp_path):
+    # instance 4 (seed 0) is unsolved by both planners, instance 0 solved by one of them
+    results = tmp_path / "instances.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in [
+        record(0, "strategy", True), record(0, "ilq", False),
+        record(4, "strategy", False), record(4, "ilq", False)]))
+    certs = tmp_path / "certificates.jsonl"
+    r = run("tools/unsolved.py", results, "--certify", "--out", certs)
+    assert r.returncode == 0, r.stderr
+    assert "1 unsolved instances" in r.stdout
+    (line,) = certs.read_text().splitlines()
+    cert = json.loads(line)
+    assert cert["problem"] == "cell_obs-0004" and cert["infeasible"] is True
+    assert [a["infeasible"] for a in cert["arms"]] == [False, True]
+
+    r = run("tools/bench_table.py", results, "--certificates", certs)
+    assert r.returncode == 0, r.stderr
+    assert "| cell_obs | strategy | 2 | 1 | 50.0 | 100.0 |" in r.stdout
+    assert "| cell_obs | ilq | 2 | 1 | 0.0 | 0.0 |" in r.stdout
+
+    # a certificate for an instance a planner solved would be a bug somewhere: refused
+    cert["index"] = 0
+    certs.write_text(json.dumps(cert) + "\n")
+    r = run("tools/bench_table.py", results, "--certificates", certs)
+    assert r.returncode != 0 and "proven infeasible" in (r.stdout + r.stderr)
+
+
+def test_unsolved_needs_something_to_do(tmp_path):
+    results = tmp_path / "instances.jsonl"
+    results.write_text(json.dumps(record(4, "strategy", False)) + "\n")
+    r = run("tools/unsolved.py", results, "--out", tmp_path / "out.jsonl")
+    assert r.returncode == 2 and "nothing to do" in r.stderr
