@@ -158,29 +158,59 @@ def relaxed_problem(problem: Problem, index: int, arm: ArmModel) -> Problem:
     return parse_problem(data, robot=arm)
 
 
-def _margins(cell: CellCollision, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-entry bound on the distance change per radian of cube half-width: self (K,), env (E,).
-    A self pair moves relative to itself only through the joints between its two links."""
-    a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
-    lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
-    hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
-    cols = np.arange(POSITIONAL_JOINTS)[None, :]
-    between = (cols >= cell.joint[lo][:, None]) & (cols < cell.joint[hi][:, None])
-    self_m = (reach[hi] * between).sum(axis=1)
-    env_m = np.repeat(reach[cell.moving].sum(axis=1), len(cell.env_others))
-    return self_m, env_m
+class _Margins:
+    """Bounds on how much each distance entry can change inside a cube, from the cube centre's
+    own geometry: rotating joint m by at most h moves a point by at most h times its distance
+    from joint m's axis; at the centre that distance is measured (the farther capsule axis
+    end: distance to an axis is convex along a segment), and inside the cube it grows by at
+    most h times the downstream joints' reach bounds (joints up to m move the point and the
+    axis together). So a capsule moves by at most
+    sum_m h (D_m + h sum_{k > m} R_k); an obstacle entry changes by its capsule's motion, a
+    self pair by its later capsule's motion through the joints between the two."""
+
+    def __init__(self, cell: CellCollision, reach: np.ndarray):
+        self.cell, self.reach = cell, reach  # reach (C, 3): axis_reach_bounds
+        a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
+        self.lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
+        self.hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
+        cols = np.arange(POSITIONAL_JOINTS)[None, :]
+        moved = cols < cell.joint[:, None]  # (C, 3): joint m moves capsule c
+        self.moved = moved
+        self.between = (cols >= cell.joint[self.lo][:, None]) & (cols < cell.joint[self.hi][:, None])
+        self.n_other = len(cell.env_others)
+
+    def at(self, q: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+        """Margins (M, K_self), (M, K_env) for cubes of half-width ``half`` centred at q."""
+        cell, R = self.cell, self.reach
+        frames = cell.frames(q)
+        w0, w1, _ = cell.capsule_axes(q)  # (M, 1, C, 3)
+        ends = np.stack([w0[:, 0], w1[:, 0]], axis=2)  # (M, C, 2, 3)
+        origin = frames.origins[:, 0, :POSITIONAL_JOINTS]  # (M, 3, 3)
+        axis = frames.axes[:, 0, :POSITIONAL_JOINTS]
+        v = ends[:, :, :, None, :] - origin[:, None, None]  # (M, C, 2, 3 joints, 3)
+        along = np.einsum("mcejk,mjk->mcej", v, axis)
+        radial = np.linalg.norm(v - along[..., None] * axis[:, None, None], axis=-1)
+        dist = radial.max(axis=2)  # (M, C, 3)
+        # downstream reach sums: sum_{k > m} R[c, k] restricted to a joint mask
+        def motion(mask: np.ndarray, caps: np.ndarray) -> np.ndarray:
+            Rm = R[caps] * mask  # (K, 3)
+            tail = np.cumsum(Rm[:, ::-1], axis=1)[:, ::-1] - Rm  # sum over k > m
+            return (half * (dist[:, caps] + half * tail[None]) * mask[None]).sum(axis=2)
+        env = motion(self.moved[cell.moving], cell.moving)  # (M, Cm)
+        self_m = motion(self.between, self.hi)  # (M, K)
+        return self_m, np.repeat(env, self.n_other, axis=1)
 
 
 def _classify(cell: CellCollision, centres: np.ndarray, half: float, clearance: float,
-              margins: tuple[np.ndarray, np.ndarray], chunk: int) -> np.ndarray:
+              margins: _Margins, chunk: int) -> np.ndarray:
     """Per cube centre (M, 3): 0 clear, 1 blocked, 2 undecided."""
-    self_m, env_m = half * margins[0], half * margins[1]
-    exact = clearance + max(self_m.max(initial=0.0), env_m.max(initial=0.0)) + 1e-3
     out = np.empty(len(centres), dtype=np.int8)
     for lo in range(0, len(centres), chunk):
         c = centres[lo:lo + chunk]
         q = np.zeros((len(c), 1, DOF))
         q[:, 0, :POSITIONAL_JOINTS] = c
+        self_m, env_m = margins.at(q, half)
+        exact = clearance + max(self_m.max(initial=0.0), env_m.max(initial=0.0)) + 1e-3
         dist = cell.evaluate(q, gradients=False, exact_below=exact)
         d_self = dist.self_.d.reshape(len(c), -1)
         d_env = dist.env.d.reshape(len(c), -1)
@@ -199,7 +229,7 @@ def cube_states(cell: CellCollision, reach: np.ndarray, settings: CertificateSet
                 ) -> tuple[np.ndarray, int]:
     """Every finest cube of one period [-pi, pi)^3 (cells^3 int8): CLEAR (every configuration
     inside keeps the clearance), BLOCKED (none does) or UNDECIDED; and the centres evaluated."""
-    margins = _margins(cell, reach)
+    margins = _Margins(cell, reach)
     n = settings.coarse
     idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     decided: list[tuple[np.ndarray, np.ndarray, int]] = []  # (cubes, verdicts, level size)
