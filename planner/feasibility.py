@@ -11,16 +11,16 @@ exists. ``certify_arm`` looks for a proof that it does not, sound by constructio
   upper arm, elbow, forearm and wrist 1, whose capsule lies on the wrist-1 axis). Removing
   bodies only adds free space, so if this arm cannot move from its start to its goal, no
   motion of the whole cell can.
-* **Certified cells.** The remaining geometry depends on (pan, lift, elbow) only. That space
+* **Certified cubes.** The remaining geometry depends on (pan, lift, elbow) only. That space
   is cut into cubes; a cube is *blocked* when at its centre some pair is closer than the
-  clearance by more than the most its distance can change inside the cube. That bound: a
+  clearance by more than the most its distance can change inside the cube (``_Margins``): a
   rotation by at most ``h`` of joint m moves a point by at most ``h`` times its distance from
-  joint m's axis, and that distance is at most the sum of the rigid link offsets from joint m's
-  origin to the point (``displacement_bounds``), whatever the other joints do; a pair with an
-  obstacle or the floor changes its distance by at most its link's displacement, a self pair by
-  what the joints between its two links move it. Cubes that are neither
-  blocked nor certainly clear are split in 8 (down to ``cells`` per 2 pi), and a cube still
-  undecided at the finest level counts as free.
+  joint m's axis -- measured at the centre, plus what the joints after m can add inside the
+  cube, bounded by the rigid link offsets (``displacement_bounds``); a pair with an obstacle
+  or the floor changes its distance by at most its link's displacement, a self pair by what
+  the joints between its two links move it. Cubes that are neither blocked nor certainly
+  clear are split in 8 (down to ``cells`` per 2 pi), and a cube still undecided at the finest
+  level counts as free.
 * **Connectivity.** Over the joints' whole ranges (pan and lift +-2 pi, the elbow +-pi; the
   geometry repeats every 2 pi, the joint values do not), the cubes reachable from the start's
   cube through unblocked cubes sharing a face, edge or corner. If the goal's cube is not among
@@ -28,7 +28,7 @@ exists. ``certify_arm`` looks for a proof that it does not, sound by constructio
   infeasible at that clearance.
 
 The converse does not hold: an arm that is not certified may still have no motion (the wrist
-and the other arms are ignored, undecided cubes count as free). Distances are the planner's own
+and the other arms' motion are ignored, undecided cubes count as free). Distances are the planner's own
 capsule model (``CellCollision``), so "infeasible" means infeasible for ``CellValidator`` at
 ``clearance`` -- the judge every planner of the benchmark is measured by.
 """
