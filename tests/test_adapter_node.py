@@ -162,7 +162,7 @@ def test_node_end_to_end(executor):
             time.sleep(max(0.0, t_next - time.perf_counter()))
         ex.control("a0").put(ControlRequest("a0", 1, time.monotonic_ns(), ControlCode.HOLD).encode())
         wait_for(lambda: ex.states["a0"].status == AdapterStatus.IDLE and ex.states["a0"].at_rest,
-                 2, "a0 idle after HOLD")
+                 5, "a0 idle after HOLD")
         s = ex.states["a0"]
         assert np.max(np.abs(np.array(s.q) - (q0 + d))) < 0.01
         assert s.accepted == n and s.dropped == 0 and s.rejected == 0

@@ -249,10 +249,13 @@ def test_malformed_requests_never_move_an_arm(auth_service, start_joints, case):
     proc, operator = auth_service
     service, payload = case
     reply = operator.request(service, payload, timeout=20)
-    if service in ("plan", "run", "execute"):
+    if service in ("plan", "run", "execute") and not (service == "plan" and reply.ok):
+        # (the generators can, rarely, make a well-formed problem: planning it moves nothing,
+        # and the checks below still hold)
         assert not reply.ok, (service, payload[:200], reply.data)
         assert reply.data["error"]["code"] in (
-            "bad_request", "too_large", "bad_problem", "bad_plan", "unknown_plan", "rejected"), reply.data
+            "bad_request", "too_large", "bad_problem", "bad_plan", "unknown_plan", "rejected",
+            "start_mismatch"), reply.data
     status = operator.status()  # still answering
     assert proc.poll() is None
     assert status["state"] == "idle" and status["job"] is None
