@@ -161,8 +161,11 @@ def test_node_end_to_end(executor):
             t_next += 0.002
             time.sleep(max(0.0, t_next - time.perf_counter()))
         ex.control("a0").put(ControlRequest("a0", 1, time.monotonic_ns(), ControlCode.HOLD).encode())
-        wait_for(lambda: ex.states["a0"].status == AdapterStatus.IDLE and ex.states["a0"].at_rest,
-                 5, "a0 idle after HOLD")
+        try:
+            wait_for(lambda: ex.states["a0"].status == AdapterStatus.IDLE and ex.states["a0"].at_rest,
+                     5, "a0 idle after HOLD")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; last state {ex.states['a0']}; node log: {node_log(proc)[-2000:]}") from None
         s = ex.states["a0"]
         assert np.max(np.abs(np.array(s.q) - (q0 + d))) < 0.01
         assert s.accepted == n and s.dropped == 0 and s.rejected == 0
