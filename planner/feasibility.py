@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .collision import CellCollision
+from .collision import CellCollision, _capsule_world
 from .kinematics import axis_reach_bounds, forward_kinematics
 from .problem import Problem, parse_problem
 from .robot import DOF, ArmModel, base_transform
@@ -174,16 +174,15 @@ class _Margins:
         self.lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
         self.hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
         cols = np.arange(POSITIONAL_JOINTS)[None, :]
-        moved = cols < cell.joint[:, None]  # (C, 3): joint m moves capsule c
-        self.moved = moved
+        self.moved = cols < cell.joint[:, None]  # (C, 3): joint m moves capsule c
         self.between = (cols >= cell.joint[self.lo][:, None]) & (cols < cell.joint[self.hi][:, None])
         self.n_other = len(cell.env_others)
 
     def at(self, q: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
         """Margins (M, K_self), (M, K_env) for cubes of half-width ``half`` centred at q."""
         cell, R = self.cell, self.reach
-        frames = cell.frames(q)
-        w0, w1, _ = cell.capsule_axes(q)  # (M, 1, C, 3)
+        frames = cell.frames(q)  # once: the capsule axes come from the same poses
+        w0, w1, _, _ = _capsule_world(frames.poses, cell.joint, cell.p0, cell.p1)  # (M, 1, C, 3)
         ends = np.stack([w0[:, 0], w1[:, 0]], axis=2)  # (M, C, 2, 3)
         origin = frames.origins[:, 0, :POSITIONAL_JOINTS]  # (M, 3, 3)
         axis = frames.axes[:, 0, :POSITIONAL_JOINTS]
@@ -274,7 +273,6 @@ def _reachable(blocked: np.ndarray, start: np.ndarray, goal: np.ndarray) -> bool
     half = n // 2
     visited = np.zeros((2 * n, 2 * n, n), dtype=np.bool_)
     stack = np.empty((1 << 20, 3), dtype=np.int32)
-    top = 0
     stack[0, 0], stack[0, 1], stack[0, 2] = start[0], start[1], start[2]
     visited[start[0], start[1], start[2]] = True
     top = 1
