@@ -8,6 +8,7 @@
     ilqarm logs list | show RUN | recover RUN     recorded runs (logs/<UTC time>-<name>/)
     ilqarm replay RUN [--execute]                 Rerun view of a run's MCAP, or re-execute its plan
     ilqarm bench --planners strategy,ilq,rrtconnect,rrtstar,chomp,br-chomp [--rrtstar-time 5] ...
+    ilqarm certify PROBLEM.toml                   prove that a problem has no valid motion
     ilqarm serve [--cell CELL]                    the cell's remote-control service (docs/remote.md)
     ilqarm remote plan|execute|run|cancel|stop|status|watch ...   its client
 
@@ -262,6 +263,9 @@ def _plan_one(path: Path, out: Path, planner, record: tuple[Path | None, bool] |
             return EXIT_ERROR
         outcome = "solved" if result.success else "not solved"
         print(_summary_line(problem.name, result, out), flush=True)
+        if not result.success:
+            print(f"  `ilqarm certify {path}` looks for a proof that no valid motion exists",
+                  flush=True)
         if recorder is not None:
             result.save(recorder.run_dir / "plan.json")
         return EXIT_OK if result.success else EXIT_UNSOLVED
@@ -561,12 +565,14 @@ def cmd_bench(args) -> int:
 # ---------------------------------------------------------------------------------------------
 # dispatch
 
+from .cli_certify import add_certify  # noqa: E402 - imports lazily
 from .cli_logs import add_logs, add_replay  # noqa: E402 - imports lazily
 from .cli_motion import add_bench_exec, add_execute, add_run, add_sim  # noqa: E402 - imports lazily
 from .cli_remote import add_remote, add_serve  # noqa: E402 - imports lazily
 
 SUBCOMMANDS: list[Callable] = [add_plan, add_scenarios, add_bench, add_sim, add_execute, add_run,
-                               add_bench_exec, add_logs, add_replay, add_serve, add_remote]
+                               add_bench_exec, add_logs, add_replay, add_certify, add_serve,
+                               add_remote]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -86,6 +86,7 @@ def test_plan_not_solved_writes_best_plan_and_exit_code_matches(tmp_path):
     data = check_plan_file(out)
     assert r.returncode == (0 if data["success"] else 3)
     assert data["iterations"] <= 1
+    assert ("ilqarm certify" in r.stdout) is (not data["success"])  # where to look next
 
 
 def test_plan_batch_continues_past_a_bad_file(tmp_path):
@@ -217,3 +218,32 @@ def test_bench_exec_prints_its_table(tmp_path):
         assert row in r.stdout, row
     final = [line for line in r.stdout.splitlines() if line.startswith("| max final error |")][0]
     assert float(final.split("|")[2].split()[0]) <= 0.01
+
+
+def test_certify_proves_an_unsolvable_instance_and_not_a_solvable_one(tmp_path):
+    """cell_obs instance 4 (seed 0; no planner solved it): arm a1 is proven unable to reach its
+    goal (exit 0, JSON written); the default problem is solvable, so not proven (exit 3); bad
+    input exits 2 with nothing written."""
+    from planner.scenarios import generate_instance
+
+    unsolvable = tmp_path / "cell_obs-0004.toml"
+    unsolvable.write_text(generate_instance("cell_obs", 4).to_toml())
+    verdict = tmp_path / "verdict.json"
+    r = ilqarm("certify", unsolvable, "--json", verdict, cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "a1: INFEASIBLE (proven)" in r.stdout and "no valid motion exists: arm a1" in r.stdout
+    data = json.loads(verdict.read_text())
+    assert data["infeasible"] is True and data["problem"] == "cell_obs-0004"
+    assert [a["infeasible"] for a in data["arms"]] == [False, True]
+
+    r = ilqarm("certify", CROSS, "--cells", "64", cwd=tmp_path, timeout=600)
+    assert r.returncode == 3, (r.stdout, r.stderr)
+    assert "a0: not proven" in r.stdout and "a1: not proven" in r.stdout
+
+    for args, words in ((["--cells", "100"], "--cells 100"), ([], "arms[0].start")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(bad_problem_text(*BAD_START))
+        out = tmp_path / "bad.json"
+        r = ilqarm("certify", CROSS if args else bad, *args, "--json", out, cwd=tmp_path)
+        assert r.returncode == 2 and words in r.stderr, (r.stdout, r.stderr)
+        assert not out.exists()
