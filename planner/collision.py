@@ -195,6 +195,16 @@ class CellCollision:
         self._tile_bound = np.tile(self.bound_radius, n)
         self._tile_radius = np.tile(self.radius, n)
 
+    def self_pair_motion(self, n_joints: int = DOF) -> tuple[np.ndarray, np.ndarray]:
+        """For each self pair: its capsule on the later link (K,) and which of the first
+        ``n_joints`` joints move it relative to the other capsule (K, n_joints) -- the joints
+        between the two links; the joints before both move them together."""
+        a, b = self.self_pairs[:, 0], self.self_pairs[:, 1]
+        first = self.joint[a] <= self.joint[b]
+        lo, hi = np.where(first, a, b), np.where(first, b, a)
+        cols = np.arange(n_joints)[None, :]
+        return hi, (cols >= self.joint[lo][:, None]) & (cols < self.joint[hi][:, None])
+
     # ----------------------------------------------------------------------------------------
     def frames(self, q: np.ndarray) -> Frames:
         """Frames for q of shape (M, N, 6)."""

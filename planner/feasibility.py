@@ -170,12 +170,9 @@ class _Margins:
 
     def __init__(self, cell: CellCollision, reach: np.ndarray):
         self.cell, self.reach = cell, reach  # reach (C, 3): axis_reach_bounds
-        a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
-        self.lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
-        self.hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
+        self.hi, self.between = cell.self_pair_motion(POSITIONAL_JOINTS)
         cols = np.arange(POSITIONAL_JOINTS)[None, :]
         self.moved = cols < cell.joint[:, None]  # (C, 3): joint m moves capsule c
-        self.between = (cols >= cell.joint[self.lo][:, None]) & (cols < cell.joint[self.hi][:, None])
         self.n_other = len(cell.env_others)
 
     def at(self, q: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:

@@ -104,19 +104,6 @@ def closest_point_segment(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.nda
     return p + d * s[..., None]
 
 
-def separation(ca: np.ndarray, cb: np.ndarray, fallback: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Distance |cb - ca| and unit normal from a to b (``fallback`` where they coincide)."""
-    diff = cb - ca
-    dist = np.sqrt(_dot(diff, diff))
-    ok = dist > 1e-9
-    normal = diff / np.where(ok, dist, 1.0)[..., None]
-    if fallback is None:
-        fallback = np.broadcast_to(np.array([0.0, 0.0, 1.0]), normal.shape)
-    normal = np.where(ok[..., None], normal, fallback)
-    return dist, normal
-
-
 def capsule_capsule(p1: np.ndarray, q1: np.ndarray, r1: np.ndarray, p2: np.ndarray,
                     q2: np.ndarray, r2: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

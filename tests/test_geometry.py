@@ -6,8 +6,7 @@ import coal
 import numpy as np
 import pytest
 
-from planner.geometry import (capsule_capsule, closest_point_segment, closest_points_segments,
-                              separation)
+from planner.geometry import capsule_capsule, closest_point_segment, closest_points_segments
 
 REQ = coal.DistanceRequest()
 
@@ -240,16 +239,6 @@ def test_batched_equals_one_at_a_time(rng):
             np.testing.assert_allclose(c1[m, k], c1s, atol=1e-15)
             np.testing.assert_allclose(c2[m, k], c2s, atol=1e-15)
             np.testing.assert_allclose(n[m, k], ns, atol=1e-15)
-
-
-def test_separation_fallback():
-    a = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
-    b = np.array([[0.0, 3.0, 4.0], [1.0, 1.0, 1.0]])
-    dist, normal = separation(a, b, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
-    np.testing.assert_allclose(dist, [5.0, 0.0])
-    np.testing.assert_allclose(normal, [[0.0, 0.6, 0.8], [0.0, 1.0, 0.0]])
-    _, normal = separation(a[1:], b[1:])
-    np.testing.assert_allclose(normal, [[0.0, 0.0, 1.0]])
 
 
 @pytest.mark.parametrize("angle", [1e-9, 1e-7, 1e-5, 1e-3])

@@ -87,11 +87,7 @@ class MotionChecker:
         R = axis_reach_bounds(problem.robot)
         self.R = R
         # self pairs: relative motion only through the joints between the two links
-        a, b = cell.self_pairs[:, 0], cell.self_pairs[:, 1]
-        lo = np.where(cell.joint[a] <= cell.joint[b], a, b)
-        hi = np.where(cell.joint[a] <= cell.joint[b], b, a)
-        cols = np.arange(DOF)[None, :]
-        between = (cols >= cell.joint[lo][:, None]) & (cols < cell.joint[hi][:, None])
+        hi, between = cell.self_pair_motion(DOF)
         self._self_R = R[hi] * between  # (Ks, 6)
         self._inter_a = R[cell.inter_caps[:, 0]]  # (Ki, 6)
         self._inter_b = R[cell.inter_caps[:, 1]]
