@@ -30,7 +30,6 @@ import argparse
 import collections
 import importlib
 import logging
-import math
 import os
 import signal
 import sys

@@ -35,9 +35,9 @@ import traceback
 from pathlib import Path
 from typing import Callable, TextIO
 
-EXIT_OK = 0
-EXIT_ERROR = 1
-EXIT_BAD_INPUT = 2
+from .cli_common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK
+from .cli_common import err as _err
+
 EXIT_UNSOLVED = 3
 
 PROBLEM_SUFFIXES = (".toml", ".json")
@@ -54,9 +54,6 @@ PLAN_ROUTES = ("strategy", "ilq")
 
 # ---------------------------------------------------------------------------------------------
 # helpers
-
-def _err(message: str) -> None:
-    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
 
 
 def _positive_int(text: str) -> int:

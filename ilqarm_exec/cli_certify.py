@@ -11,14 +11,11 @@ that the arm cannot get from its start to its goal while keeping the validator's
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
+from .cli_common import err as _err
+
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NOT_PROVEN = 0, 1, 2, 3
-
-
-def _err(message: str) -> None:
-    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
 
 
 def add_certify(subparsers) -> None:

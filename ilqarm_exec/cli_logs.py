@@ -11,11 +11,9 @@ import json
 import sys
 from pathlib import Path
 
+from .cli_common import err as _err
+
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT = 0, 1, 2
-
-
-def _err(message: str) -> None:
-    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
 
 
 def _log_dir_argument(p: argparse.ArgumentParser) -> None:
@@ -190,7 +188,7 @@ def cmd_logs_recover(args) -> int:
                                  "; the original was complete"))
     rrd = s.get("rrd")
     if rrd is not None:
-        print(f"  run.rrd: " + ("regenerated" if rrd.get("ok") else f"FAILED: {rrd.get('error')}"))
+        print("  run.rrd: " + ("regenerated" if rrd.get("ok") else f"FAILED: {rrd.get('error')}"))
     print(f"  outcome: {s.get('outcome')}; summary.json updated")
     return EXIT_OK
 

@@ -10,16 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from .cli_common import err as _err
+
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_UNSOLVED, EXIT_REJECTED, EXIT_ABORTED = 0, 1, 2, 3, 4, 5
-
-
-def _err(message: str) -> None:
-    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
 
 
 def _add_executor_arguments(p: argparse.ArgumentParser) -> None:
@@ -471,7 +468,7 @@ def cmd_bench_exec(args) -> int:
         f"{np.median([r.lateness_p50_ms for r in rs]):.3f} / {max(r.lateness_p99_ms for r in rs):.3f} ms"))
     row("command latency executor -> adapter p50 (median run) / p99 (worst run)", lambda rs: (
         f"{np.median([r.latency_p50_ms for r in rs]):.3f} / {max(r.latency_p99_ms for r in rs):.3f} ms"))
-    print(f"| longest pause between commands (median run / worst run) | " + " | ".join(
+    print("| longest pause between commands (median run / worst run) | " + " | ".join(
         f"{np.median(gaps_ms[m]):.1f} / {max(gaps_ms[m]):.1f} ms" for m in modes) + " |")
     row("max tracking error (commanded vs measured)",
         lambda rs: f"{max(max(r.max_tracking_error) for r in rs):.4f} rad")

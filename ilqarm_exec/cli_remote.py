@@ -9,23 +9,18 @@ listen endpoint beyond loopback without authentication (refused before anything 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
 
+from .cli_common import err as _err
 from .cli_motion import _add_executor_arguments, _executor_config
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_UNSOLVED, EXIT_REFUSED, EXIT_ABORTED, EXIT_NO_SERVICE = 0, 1, 2, 3, 4, 5, 6
-
-
-def _err(message: str) -> None:
-    print(f"ilqarm: {message}", file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -119,7 +119,7 @@ def _solve_dense(game: LQGame) -> LQStrategy:
     for t in range(T - 1, -1, -1):
         if time_varying or t == T - 1:
             A, B = _at(game.A, t, 2), _at(game.B, t, 2)
-            At, Bt = A.T, B.T.reshape(N, m, n)  # B_i' for each player
+            Bt = B.T.reshape(N, m, n)  # B_i' for each player
         BZ = Bt @ Z  # (N, m, n): B_i' Z_i
         S = BZ @ B  # (N, m, N*m): block row i of the stacked first-order conditions
         S4 = S.reshape(N, m, N, m)

@@ -174,7 +174,6 @@ def test_plan_run_busy_cancel(service):
         assert np.allclose(joints(status), [[3.942, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # run the way back (TOML text body), waiting for the end
-        import tomllib  # noqa: F401 - the body is the file format
         back = reversed_problem()
         result = client.run(back, timeout=120)
         assert result["outcome"] == "succeeded" and result["planned"]["success"]
