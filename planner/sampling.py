@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .baselines.common import DEFAULT_MARGIN, MotionChecker, start_goal
+from .baselines.common import MotionChecker, start_goal
 from .problem import Problem
 from .robot import DOF
 
@@ -36,7 +36,11 @@ class SamplingSettings:
     max_nodes: int = 20000  # per tree
     shortcut_rounds: int = 80
     patience: int = 20  # failed shortcut tries in a row before shortcutting stops
-    margin: float = DEFAULT_MARGIN  # m: clearance every edge keeps (the validator demands 0.01)
+    # m: clearance every edge provably keeps; the validator demands 0.01. 0.02 (the OMPL
+    # baselines') shuts narrow passages: on the cell_obs instances that nothing solved in 120 s
+    # at 0.02, 0.012 solved 5 of 20 in 60 s, and it solved 18 of the 19 the strategy had solved
+    # by sampling at 0.02 (BENCHMARKS.md). The game's refinement moves the path off the margin.
+    margin: float = 0.012
     # Samples are drawn per joint within this much (rad) of the interval between the joint's
     # start and goal (and within the joint limits); None: the whole joint range.
     padding: float | None = np.pi / 2
