@@ -59,3 +59,27 @@ def test_unsolved_needs_something_to_do(tmp_path):
     results.write_text(json.dumps(record(4, "strategy", False)) + "\n")
     r = run("tools/unsolved.py", results, "--out", tmp_path / "out.jsonl")
     assert r.returncode == 2 and "nothing to do" in r.stderr
+
+
+def test_selection_by_planner_proofs_and_shards(tmp_path):
+    """--planner takes what that planner left unsolved, --skip-proven drops the certified
+    instances, --shard K/N every N-th from the K-th: here only instance 5 is left to re-plan."""
+    results = tmp_path / "instances.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in [
+        record(0, "strategy", False), record(0, "ilq", True),
+        record(4, "strategy", False), record(4, "ilq", False),
+        record(5, "strategy", False), record(6, "strategy", True)]))
+    certs = tmp_path / "certificates.jsonl"
+    certs.write_text("".join(json.dumps({"scenario": "cell_obs", "index": i, "kind": "certificate",
+                                         "infeasible": i == 4}) + "\n" for i in (4, 5)))
+    out = tmp_path / "replan.jsonl"
+    r = run("tools/unsolved.py", results, "--planner", "strategy", "--skip-proven", certs,
+            "--shard", "2/2", "--replan", "strategy", "--time-limit", "0.5", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "1 unsolved instances" in r.stdout  # strategy left 0, 4, 5; 4 proven; shard 2 of [0, 5]
+    (line,) = out.read_text().splitlines()
+    rec = json.loads(line)
+    assert rec["index"] == 5 and rec["variant"] == "strategy" and rec["scenario"] == "cell_obs"
+
+    r = run("tools/unsolved.py", results, "--certify", "--shard", "3/2", "--out", out)
+    assert r.returncode == 2 and "1 <= K <= N" in r.stderr

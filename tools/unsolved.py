@@ -10,6 +10,8 @@ that no planner in it solved, regenerates it from its scenario, index and seed, 
 
     python tools/unsolved.py out/instances.jsonl --certify --out certificates.jsonl
     python tools/unsolved.py out/instances.jsonl --replan strategy --time-limit 120 --out replan.jsonl
+    python tools/unsolved.py out/instances.jsonl --planner strategy --skip-proven certificates.jsonl \
+        --replan strategy --shard 1/2 --out replan-1.jsonl      # and --shard 2/2 beside it
 
 ``tools/bench_table.py --certificates`` adds the certified instances to the bench's table.
 """
@@ -36,16 +38,36 @@ def read_jsonl(path: Path) -> list[dict]:
         return [json.loads(line) for line in fh if line.strip()]
 
 
-def unsolved(records: list[dict]) -> list[tuple[str, int]]:
-    """(scenario, index) of the instances no planner solved, in file order."""
+def unsolved(records: list[dict], planner: str | None = None) -> list[tuple[str, int]]:
+    """(scenario, index) of the instances no planner solved (``planner``: that planner did
+    not solve), in file order."""
     solved, seen = set(), []
     for r in records:
+        if planner is not None and r.get("variant") != planner:
+            continue
         key = (r["scenario"], int(r["index"]))
         if key not in seen:
             seen.append(key)
         if r["success"]:
             solved.add(key)
     return [k for k in seen if k not in solved]
+
+
+def proven_infeasible(paths: list[Path]) -> set[tuple[str, int]]:
+    """(scenario, index) of the instances certified infeasible in ``--certify`` outputs."""
+    return {(r["scenario"], int(r["index"])) for p in paths for r in read_jsonl(p)
+            if r.get("kind") == "certificate" and r.get("infeasible")}
+
+
+def shard(text: str) -> tuple[int, int]:
+    """``K/N`` -> (K, N) with 1 <= K <= N: this process takes every N-th instance from the K-th."""
+    try:
+        k, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not K/N: {text!r}") from None
+    if not 1 <= k <= n:
+        raise argparse.ArgumentTypeError(f"need 1 <= K <= N, got {text}")
+    return k, n
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,14 +79,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cells", type=int, default=256, help="certificate cubes per 2 pi (default 256)")
     ap.add_argument("--replan", default=None, help="comma-separated planners to run again")
     ap.add_argument("--time-limit", type=float, default=120.0, help="for --replan (s, default 120)")
+    ap.add_argument("--planner", default=None,
+                    help="take the instances this planner did not solve (default: no planner did)")
+    ap.add_argument("--skip-proven", type=Path, action="append", default=[], metavar="CERTS",
+                    help="leave out the instances proven infeasible in this --certify output "
+                         "(repeatable)")
+    ap.add_argument("--shard", type=shard, default=(1, 1), metavar="K/N",
+                    help="take every N-th instance from the K-th (to split the work between "
+                         "processes)")
     ap.add_argument("--out", type=Path, required=True, help="JSON lines written here")
     args = ap.parse_args(argv)
     if not args.certify and not args.replan:
         ap.error("nothing to do: give --certify and/or --replan")
-    todo = unsolved(read_jsonl(args.results))
+    todo = unsolved(read_jsonl(args.results), args.planner)
     if args.scenarios:
         keep = set(args.scenarios.split(","))
         todo = [k for k in todo if k[0] in keep]
+    proven = proven_infeasible(args.skip_proven)
+    todo = [k for k in todo if k not in proven]
+    k, n = args.shard
+    todo = todo[k - 1::n]
     print(f"{len(todo)} unsolved instances", flush=True)
     settings = CertificateSettings(cells=args.cells)
     planners = args.replan.split(",") if args.replan else []
