@@ -15,9 +15,7 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
    it. Sampling paths with different seeds (so possibly other homotopies) are tried in turn
    until one refines to a valid plan or the time limit is reached (``warm_starts``: a fixed
    number instead); every second one samples the whole joint range rather than a box around
-   start and goal, for motions that must swing a joint the long way round, and tries 3-4,
-   7-8, ... keep a narrower edge margin (``narrow_margin``) for gaps barely wider than the
-   validator's clearance.
+   start and goal, for motions that must swing a joint the long way round.
 3. ``rrt-smoothed`` / ``rrt-polyline`` -- when the refinement does not validate either: the
    sampling path itself, timed within the limits -- smoothly (``rrt-smoothed``) when that
    motion validates, else rest-to-rest along every segment (``rrt-polyline``, exactly the
@@ -70,10 +68,6 @@ class StrategyOptions:
     # samples the whole joint range instead of ``sampling.padding`` around start and goal.
     warm_starts: int | None = None
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
-    # Tries 3-4, 7-8, ... keep this smaller edge margin than ``sampling.margin`` (None: never):
-    # some passages are narrower still (BENCHMARKS.md, session 4); the first tries keep the
-    # larger one, which leaves the game's refinement more room.
-    narrow_margin: float | None = 0.0105
     time_limit: float = 120.0  # s, all stages together (set-up included)
     guide: bool = True  # grow the sampling trees along the game's failed trajectories first
 
@@ -122,15 +116,9 @@ class StrategyPlanner:
         self.stages: list[StageRecord] = []
         self._solvers: dict[int, ILQGameSolver] = {}
         self.solver = self._solver(problem.steps)
-        self._checkers: dict[float, MotionChecker] = {}
+        self.checker = MotionChecker(problem, self.solver.cell, margin=self.options.sampling.margin)
 
     # -----------------------------------------------------------------------------------------
-    def checker(self, margin: float) -> MotionChecker:
-        """The proven edge check keeping ``margin`` (one per margin, sharing the game's cell)."""
-        if margin not in self._checkers:
-            self._checkers[margin] = MotionChecker(self.problem, self.solver.cell, margin=margin)
-        return self._checkers[margin]
-
     def remaining(self) -> float:
         return self.options.time_limit - (time.perf_counter() - self.started)
 
@@ -209,20 +197,16 @@ class StrategyPlanner:
             if result.success or (fallback is not None and fallback.success) or self.remaining() <= 0:
                 break
             t0 = time.perf_counter()
-            narrow = o.narrow_margin is not None and (salt // 2) % 2 == 1
             settings = replace(o.sampling, time_limit=min(o.sampling.time_limit, self.remaining()),
-                               padding=o.sampling.padding if salt % 2 == 0 else None,
-                               margin=o.narrow_margin if narrow else o.sampling.margin)
-            path = sample_path(self.problem, self.checker(settings.margin), salt=salt,
-                               settings=settings,
+                               padding=o.sampling.padding if salt % 2 == 0 else None)
+            path = sample_path(self.problem, self.checker, salt=salt, settings=settings,
                                guides=tuple(a.q for a in attempts) if o.guide else ())
             if path is None:
                 where = ("the whole joint range" if settings.padding is None
                          else f"{settings.padding:.2f} rad around start and goal")
                 self.stages.append(StageRecord("rrt", 0, time.perf_counter() - t0, False,
                                                f"no sampling path within {settings.time_limit:.1f} s"
-                                               f" (samples from {where}, edge margin "
-                                               f"{settings.margin * 100:.2f} cm)",
+                                               f" (samples from {where})",
                                                self.problem.horizon))
                 continue
             try:

@@ -113,9 +113,4 @@ def test_no_sampling_path_leaves_the_best_game_plan_unsolved(stuck):
     assert len(tries) >= 4
     assert "around start and goal" in tries[0] and "whole joint range" in tries[1]
     assert "around start and goal" in tries[2]
-    # tries 1-2 keep the sampling margin, 3-4 the narrow one, 5-6 the sampling margin again
-    margins = [t.split("edge margin ")[1].split(" cm")[0] for t in tries]
-    wide, narrow = (f"{m * 100:.2f}" for m in (options.sampling.margin, options.narrow_margin))
-    assert margins[:4] == [wide, wide, narrow, narrow] and wide != narrow
-    assert all(m == (wide if (k // 2) % 2 == 0 else narrow) for k, m in enumerate(margins))
     assert 4.0 <= result.planning_time_s < 10.0  # it stops at the limit (one last try may overrun)
