@@ -58,6 +58,7 @@ class SampledPath:
     raw_length: float  # rad (Euclidean in the stacked space), before shortcutting
     search_s: float
     shortcut_s: float
+    margin: float = 0.0  # m: the clearance its edges provably keep
 
     @property
     def length(self) -> float:
@@ -67,7 +68,7 @@ class SampledPath:
         return {"seed": self.seed, "nodes": self.nodes, "raw_waypoints": self.raw_waypoints,
                 "waypoints": len(self.waypoints), "raw_length": round(self.raw_length, 4),
                 "length": round(self.length, 4), "search_s": round(self.search_s, 4),
-                "shortcut_s": round(self.shortcut_s, 4)}
+                "shortcut_s": round(self.shortcut_s, 4), "margin": self.margin}
 
 
 def problem_seed(problem: Problem, salt: int = 0) -> int:
@@ -232,4 +233,4 @@ def sample_path(problem: Problem, checker: MotionChecker | None = None, salt: in
         return None
     short = shortcut(raw, checker, rng, s)
     return SampledPath(short, seed, nodes, len(raw), polyline_length(raw), t1 - t0,
-                       time.perf_counter() - t1)
+                       time.perf_counter() - t1, checker.margin)

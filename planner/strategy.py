@@ -206,7 +206,8 @@ class StrategyPlanner:
                          else f"{settings.padding:.2f} rad around start and goal")
                 self.stages.append(StageRecord("rrt", 0, time.perf_counter() - t0, False,
                                                f"no sampling path within {settings.time_limit:.1f} s"
-                                               f" (samples from {where})",
+                                               f" (samples from {where}, edge margin "
+                                               f"{self.checker.margin * 100:.2f} cm)",
                                                self.problem.horizon))
                 continue
             try:

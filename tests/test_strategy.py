@@ -113,4 +113,5 @@ def test_no_sampling_path_leaves_the_best_game_plan_unsolved(stuck):
     assert len(tries) >= 4
     assert "around start and goal" in tries[0] and "whole joint range" in tries[1]
     assert "around start and goal" in tries[2]
+    assert all(f"edge margin {options.sampling.margin * 100:.2f} cm" in t for t in tries)
     assert 4.0 <= result.planning_time_s < 10.0  # it stops at the limit (one last try may overrun)
