@@ -180,13 +180,9 @@ class _Margins:
         cell, R = self.cell, self.reach
         frames = cell.frames(q)  # once: the capsule axes come from the same poses
         w0, w1, _, _ = _capsule_world(frames.poses, cell.joint, cell.p0, cell.p1)  # (M, 1, C, 3)
-        ends = np.stack([w0[:, 0], w1[:, 0]], axis=2)  # (M, C, 2, 3)
-        origin = frames.origins[:, 0, :POSITIONAL_JOINTS]  # (M, 3, 3)
-        axis = frames.axes[:, 0, :POSITIONAL_JOINTS]
-        v = ends[:, :, :, None, :] - origin[:, None, None]  # (M, C, 2, 3 joints, 3)
-        along = np.einsum("mcejk,mjk->mcej", v, axis)
-        radial = np.linalg.norm(v - along[..., None] * axis[:, None, None], axis=-1)
-        dist = radial.max(axis=2)  # (M, C, 3)
+        dist = _axis_distances(np.ascontiguousarray(w0[:, 0]), np.ascontiguousarray(w1[:, 0]),
+                               np.ascontiguousarray(frames.origins[:, 0, :POSITIONAL_JOINTS]),
+                               np.ascontiguousarray(frames.axes[:, 0, :POSITIONAL_JOINTS]))
         # downstream reach sums: sum_{k > m} R[c, k] restricted to a joint mask
         def motion(mask: np.ndarray, caps: np.ndarray) -> np.ndarray:
             Rm = R[caps] * mask  # (K, 3)
@@ -195,6 +191,28 @@ class _Margins:
         env = motion(self.moved[cell.moving], cell.moving)  # (M, Cm)
         self_m = motion(self.between, self.hi)  # (M, K)
         return self_m, np.repeat(env, self.n_other, axis=1)
+
+
+@njit(cache=True)
+def _axis_distances(w0: np.ndarray, w1: np.ndarray, origin: np.ndarray, axis: np.ndarray
+                    ) -> np.ndarray:
+    """(M, C, J): the farther of capsule c's axis ends (w0, w1: (M, C, 3)) from joint j's axis
+    (a point ``origin`` (M, J, 3) and a unit direction ``axis`` (M, J, 3))."""
+    m, c, j = w0.shape[0], w0.shape[1], origin.shape[1]
+    out = np.empty((m, c, j))
+    for t in range(m):
+        for k in range(c):
+            for a in range(j):
+                best = 0.0
+                for end in (w0, w1):
+                    vx = end[t, k, 0] - origin[t, a, 0]
+                    vy = end[t, k, 1] - origin[t, a, 1]
+                    vz = end[t, k, 2] - origin[t, a, 2]
+                    s = vx * axis[t, a, 0] + vy * axis[t, a, 1] + vz * axis[t, a, 2]
+                    rx, ry, rz = vx - s * axis[t, a, 0], vy - s * axis[t, a, 1], vz - s * axis[t, a, 2]
+                    best = max(best, math.sqrt(rx * rx + ry * ry + rz * rz))
+                out[t, k, a] = best
+    return out
 
 
 def _classify(cell: CellCollision, centres: np.ndarray, half: float, clearance: float,
