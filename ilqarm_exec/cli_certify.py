@@ -22,7 +22,7 @@ def add_certify(subparsers) -> None:
     p = subparsers.add_parser(
         "certify", help="prove that a problem has no valid motion (or say it is not proven)",
         description="Look for a proof that some arm cannot move from its start to its goal with "
-                    "the validator's clearance (planner/feasibility.py; 10-80 s per arm at 256 "
+                    "the validator's clearance (planner/feasibility.py; about 10 s per arm at 256 "
                     "cubes per 2 pi). Exit 0: proven infeasible; 3: not proven (nothing is "
                     "known either way); 2: bad input.")
     p.add_argument("problem", type=Path, help="problem file (.toml/.json)")
