@@ -18,6 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from planner.bench import InstanceResult, format_markdown, format_routes, summarize  # noqa: E402
+from unsolved import proven_infeasible  # noqa: E402 - tools/unsolved.py writes the certificates
 
 
 def load(path: str) -> list[InstanceResult]:
@@ -34,8 +35,7 @@ def load(path: str) -> list[InstanceResult]:
 def certified_table(results: list[InstanceResult], certificates: str) -> str:
     """Per (scenario, planner): instances, those proven infeasible, and the success rate over
     the others (a proven-infeasible instance cannot have been solved)."""
-    proven = {(c["scenario"], int(c["index"])) for c in map(json.loads, Path(certificates).read_text().splitlines())
-              if c.get("kind") == "certificate" and c["infeasible"]}
+    proven = proven_infeasible([Path(certificates)])
     groups: dict[tuple[str, str], list[InstanceResult]] = {}
     for r in results:
         groups.setdefault((r.scenario, r.variant), []).append(r)
