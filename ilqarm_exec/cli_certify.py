@@ -13,9 +13,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .cli_common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK
 from .cli_common import err as _err
 
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NOT_PROVEN = 0, 1, 2, 3
+EXIT_NOT_PROVEN = 3
 
 
 def add_certify(subparsers) -> None:

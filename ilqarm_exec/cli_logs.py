@@ -11,9 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+from .cli_common import EXIT_BAD_INPUT, EXIT_OK
 from .cli_common import err as _err
-
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def _log_dir_argument(p: argparse.ArgumentParser) -> None:

@@ -14,9 +14,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from .cli_common import EXIT_BAD_INPUT, EXIT_OK
 from .cli_common import err as _err
 
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_UNSOLVED, EXIT_REJECTED, EXIT_ABORTED = 0, 1, 2, 3, 4, 5
+EXIT_UNSOLVED, EXIT_REJECTED, EXIT_ABORTED = 3, 4, 5
 
 
 def _add_executor_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,10 +17,11 @@ import threading
 import time
 from pathlib import Path
 
+from .cli_common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK
 from .cli_common import err as _err
 from .cli_motion import _add_executor_arguments, _executor_config
 
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_UNSOLVED, EXIT_REFUSED, EXIT_ABORTED, EXIT_NO_SERVICE = 0, 1, 2, 3, 4, 5, 6
+EXIT_UNSOLVED, EXIT_REFUSED, EXIT_ABORTED, EXIT_NO_SERVICE = 3, 4, 5, 6
 
 
 # ---------------------------------------------------------------------------------------------
