@@ -114,38 +114,44 @@ def displacement_bounds(arm: ArmModel) -> np.ndarray:
     return axis_reach_bounds(arm)[:, :POSITIONAL_JOINTS]
 
 
+def _occupied_in_base_frame(arm: ArmModel) -> list[dict]:
+    """What one arm occupies in every configuration, in its base frame (problem-file obstacle
+    dicts): for each base capsule with a vertical axis, the cylinder inside it; for each capsule
+    turned by the pan joint only, the ball around the point of the pan axis nearest its axis
+    segment, of the capsule's radius less that distance (every rotation of the capsule contains
+    it: a point of the ball is within the radius of the segment point at that distance)."""
+    out = []
+    placement = arm.joint_placements[0]  # frame 1 turns about its z axis through this origin
+    origin, axis_z = placement[:3, 3], placement[:3, 2]
+    for cap in arm.capsules:
+        if cap.joint == 0 and np.allclose(cap.p0[:2], cap.p1[:2]) and cap.length > 0:
+            lo, hi = sorted((cap.p0[2], cap.p1[2]))
+            out.append({"type": "cylinder", "center": np.array([*cap.p0[:2], (lo + hi) / 2]),
+                        "radius": float(cap.radius), "length": float(hi - lo)})
+        elif cap.joint == 1:
+            a, b = (placement[:3, :3] @ p + origin for p in (cap.p0, cap.p1))
+            seg = a[None] + np.linspace(0.0, 1.0, 201)[:, None] * (b - a)[None]
+            along = (seg - origin) @ axis_z
+            radial = np.linalg.norm(seg - origin - along[:, None] * axis_z, axis=1)
+            best = int(np.argmin(radial))
+            spare = cap.radius - radial[best]
+            if spare > 0:
+                out.append({"type": "sphere", "center": origin + along[best] * axis_z,
+                            "radius": float(spare)})
+    return out
+
+
 def always_occupied(problem: Problem, index: int) -> list[dict]:
-    """Problem-file obstacles inside what every arm but ``index`` occupies in any configuration:
-    for each base capsule with a vertical axis, the cylinder inside it; for each capsule turned
-    by the pan joint only, the ball around the point of the pan axis nearest its axis segment,
-    of the capsule's radius less that distance (every rotation of the capsule contains it)."""
-    arm = problem.robot
+    """Problem-file obstacles inside what every arm but ``index`` occupies in any configuration
+    (``_occupied_in_base_frame``, placed at each of those arms' bases)."""
+    local = _occupied_in_base_frame(problem.robot)
     out = []
     for k, other in enumerate(problem.arms):
         if k == index:
             continue
         base = base_transform(other.base)
-        for cap in arm.capsules:
-            if cap.joint == 0 and np.allclose(cap.p0[:2], cap.p1[:2]) and cap.length > 0:
-                lo, hi = sorted((cap.p0[2], cap.p1[2]))
-                centre = base[:3, :3] @ np.array([*cap.p0[:2], (lo + hi) / 2]) + base[:3, 3]
-                out.append({"type": "cylinder", "center": centre.tolist(),
-                            "radius": float(cap.radius), "length": float(hi - lo)})
-            elif cap.joint == 1:
-                # frame 1 turns about its z axis through the origin of joint 1's placement
-                origin = arm.joint_placements[0][:3, 3]
-                axis_z = arm.joint_placements[0][:3, 2]
-                a, b = (arm.joint_placements[0][:3, :3] @ p + origin for p in (cap.p0, cap.p1))
-                t = np.linspace(0.0, 1.0, 201)
-                seg = a[None] + t[:, None] * (b - a)[None]
-                along = (seg - origin) @ axis_z
-                radial = np.linalg.norm(seg - origin - along[:, None] * axis_z, axis=1)
-                best = int(np.argmin(radial))
-                spare = cap.radius - radial[best]
-                if spare > 0:
-                    centre_local = origin + along[best] * axis_z
-                    centre = base[:3, :3] @ centre_local + base[:3, 3]
-                    out.append({"type": "sphere", "center": centre.tolist(), "radius": float(spare)})
+        out += [{**shape, "center": (base[:3, :3] @ shape["center"] + base[:3, 3]).tolist()}
+                for shape in local]
     return out
 
 
