@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from planner.collision import CellCollision
-from planner.feasibility import (BLOCKED, CLEAR, CertificateSettings, _reachable,
-                                 _tiled_index, always_occupied, cube_states, relaxed_problem, certify_arm, certify_problem,
-                                 displacement_bounds, reduced_arm)
+from planner.feasibility import (BLOCKED, CLEAR, CertificateSettings, _reachable, _tiled_index,
+                                 always_occupied, certify_arm, certify_problem, cube_states,
+                                 displacement_bounds, reduced_arm, relaxed_problem)
+from planner.geometry import closest_point_segment
 from planner.problem import load_problem
 from planner.robot import DOF, load_arm_model
 from planner.scenarios import generate_instance
@@ -94,9 +95,7 @@ def test_always_occupied_volumes_are_inside_the_other_arm_in_any_configuration()
             pts = c + np.stack([rad * np.cos(ang), rad * np.sin(ang),
                                 rng.uniform(-v["length"] / 2, v["length"] / 2, 50)], axis=1)
         for p in pts:  # inside some capsule of a0 in every configuration
-            ab = a1 - a0
-            t = np.clip(np.einsum("mck,mck->mc", p - a0, ab) / np.maximum(np.einsum("mck,mck->mc", ab, ab), 1e-12), 0, 1)
-            gap = np.linalg.norm(p - (a0 + t[..., None] * ab), axis=-1) - radius[None]
+            gap = np.linalg.norm(p - closest_point_segment(a0, a1, p), axis=-1) - radius[None]
             assert np.all(gap.min(axis=1) <= 1e-9)
 
 
