@@ -1,22 +1,30 @@
 """The UR5e model: kinematics, capsule collision geometry and limits, all from configs/robots.
 
-One source of truth: ``configs/robots/ur5e.urdf`` (generated from UR's DH table by
-``tools/gen_ur5e_urdf.py``) gives pinocchio the kinematic tree and gives the capsules;
-``configs/robots/ur5e_collision.toml`` lists the capsule pairs excluded from self-collision
-(like an SRDF's disable_collisions); ``configs/limits/ur5e.toml`` gives the limits.
+One source of truth: ``configs/robots/ur5e.urdf`` (generated from UR's DH table, the
+capsules fitted to UR's CAD meshes and the meshes by ``tools/gen_ur5e_urdf.py``) gives
+pinocchio the kinematic tree and gives the capsules; ``configs/robots/ur5e_collision.toml``
+lists the capsule pairs excluded from self-collision (like an SRDF's disable_collisions,
+derived by ``tools/derive_disabled_pairs.py``); ``configs/limits/ur5e.toml`` gives the limits.
+An arm that carries a tool is the same model with the tool's capsules on its wrist 3
+(``ArmModel.with_tool``, ``planner/tool.py``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .tool import Tool
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_URDF = CONFIG_DIR / "robots" / "ur5e.urdf"
@@ -32,6 +40,7 @@ UR_JOINT_NAMES = (
     "wrist_3_joint",
 )
 DOF = 6
+TOOL_LINK = "tool"  # the link name of a tool's capsules (fixed to wrist 3, joint 6)
 
 
 @dataclass(frozen=True)
@@ -81,7 +90,8 @@ class CapsuleSpec:
     def local_frame(self) -> np.ndarray:
         """4x4 pose of the capsule's own frame (centre, z along the axis) in the link frame."""
         axis = self.p1 - self.p0
-        z = axis / np.linalg.norm(axis)
+        norm = np.linalg.norm(axis)
+        z = axis / norm if norm > 1e-12 else np.array([0.0, 0.0, 1.0])  # a sphere: any axis
         helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         x = np.cross(helper, z)
         x /= np.linalg.norm(x)
@@ -94,7 +104,7 @@ class CapsuleSpec:
 
 @dataclass(frozen=True)
 class ArmModel:
-    """Everything the planner needs to know about one arm type."""
+    """Everything the planner needs to know about one arm type (and the tool it carries)."""
 
     name: str
     urdf_path: Path
@@ -105,6 +115,35 @@ class ArmModel:
     capsules: tuple[CapsuleSpec, ...]
     self_pairs: np.ndarray  # (K, 2) capsule indices checked for self-collision
     limits: ArmLimits
+    disabled: frozenset[frozenset[str]] = frozenset()  # capsule-name pairs never checked
+    tool: "Tool | None" = None
+    bare: "ArmModel | None" = None  # the arm without its tool (None: this is it)
+
+    @staticmethod
+    def adjacent(a: CapsuleSpec, b: CapsuleSpec) -> bool:
+        """Capsules that touch at a joint by construction, never checked: the same or adjacent
+        links; a tool's capsules only against its own wrist 3 (and each other)."""
+        if TOOL_LINK in (a.link, b.link):
+            return a.joint == b.joint
+        return abs(a.joint - b.joint) <= 1
+
+    def with_tool(self, tool: "Tool | None") -> "ArmModel":
+        """This arm carrying ``tool`` on its flange (the tool's capsules join wrist 3's)."""
+        bare = self.bare or self
+        if tool is None:
+            return bare
+        flange = bare.flange_placement
+        extra = tuple(CapsuleSpec(name=c.name, link=TOOL_LINK, joint=DOF,
+                                  p0=flange[:3, :3] @ c.p0 + flange[:3, 3],
+                                  p1=flange[:3, :3] @ c.p1 + flange[:3, 3], radius=c.radius)
+                      for c in tool.capsules)
+        capsules = bare.capsules + extra
+        names = [c.name for c in capsules]
+        if len(set(names)) != len(names):
+            raise ValueError(f"tool {tool.name}: capsule names clash with the arm's")
+        disabled = bare.disabled | frozenset(frozenset(p) for p in tool.disabled)
+        return dataclasses.replace(bare, capsules=capsules, self_pairs=_self_pairs(capsules, disabled),
+                                   disabled=disabled, tool=tool, bare=bare)
 
     @property
     def base_capsules(self) -> np.ndarray:
@@ -155,9 +194,10 @@ def _strip_geometry(urdf_text: str) -> str:
 
 
 @lru_cache(maxsize=None)
-def load_arm_model(urdf: Path = DEFAULT_URDF, collision: Path = DEFAULT_COLLISION,
+def load_arm_model(urdf: Path = DEFAULT_URDF, collision: Path | None = DEFAULT_COLLISION,
                    limits: Path = DEFAULT_LIMITS) -> ArmModel:
-    """Load (once per set of paths) the arm model used everywhere in ilqarm."""
+    """Load (once per set of paths) the arm model used everywhere in ilqarm (``collision``
+    None: no disabled pairs, as when deriving them)."""
     text = Path(urdf).read_text()
     model = pin.buildModelFromXML(_strip_geometry(text))
     names = tuple(model.names[i] for i in range(1, model.njoints))
@@ -173,28 +213,30 @@ def load_arm_model(urdf: Path = DEFAULT_URDF, collision: Path = DEFAULT_COLLISIO
     capsules = parse_capsules(text, link_to_joint)
     if not capsules:
         raise ValueError(f"{urdf}: no capsule collision geometry")
-    by_name = {c.name: i for i, c in enumerate(capsules)}
-    disabled = tomllib.loads(Path(collision).read_text()).get("disabled_pairs", [])
-    disabled_set = set()
-    for entry in disabled:
-        a, b = entry["a"], entry["b"]
-        if a not in by_name or b not in by_name:
-            raise ValueError(f"{collision}: unknown capsule in disabled pair {a!r}-{b!r}")
-        disabled_set.add(frozenset((by_name[a], by_name[b])))
-    pairs = []
-    for i in range(len(capsules)):
-        for j in range(i + 1, len(capsules)):
-            ji, jj = capsules[i].joint, capsules[j].joint
-            if abs(ji - jj) <= 1:  # same or adjacent link: always touching at the joint
-                continue
-            if frozenset((i, j)) in disabled_set:
-                continue
-            pairs.append((i, j))
+    disabled = _read_disabled(collision, {c.name for c in capsules}) if collision is not None else frozenset()
     return ArmModel(
         name=model.name or "ur5e", urdf_path=Path(urdf), joint_names=names, pin_model=model,
         joint_placements=placements, flange_placement=flange, capsules=capsules,
-        self_pairs=np.array(pairs, dtype=int).reshape(-1, 2),
-        limits=ArmLimits.from_toml(limits))
+        self_pairs=_self_pairs(capsules, disabled), limits=ArmLimits.from_toml(limits),
+        disabled=disabled)
+
+
+def _read_disabled(path: Path, names: set[str]) -> frozenset[frozenset[str]]:
+    out = set()
+    for entry in tomllib.loads(Path(path).read_text()).get("disabled_pairs", []):
+        a, b = entry["a"], entry["b"]
+        if a not in names or b not in names:
+            raise ValueError(f"{path}: unknown capsule in disabled pair {a!r}-{b!r}")
+        out.add(frozenset((a, b)))
+    return frozenset(out)
+
+
+def _self_pairs(capsules: tuple[CapsuleSpec, ...], disabled: frozenset[frozenset[str]]) -> np.ndarray:
+    """Index pairs of the capsules checked against each other: not adjacent, not disabled."""
+    pairs = [(i, j) for i in range(len(capsules)) for j in range(i + 1, len(capsules))
+             if not ArmModel.adjacent(capsules[i], capsules[j])
+             and frozenset((capsules[i].name, capsules[j].name)) not in disabled]
+    return np.array(pairs, dtype=int).reshape(-1, 2)
 
 
 def base_transform(base: np.ndarray) -> np.ndarray:

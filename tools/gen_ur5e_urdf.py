@@ -1,9 +1,10 @@
-"""Generate configs/robots/ur5e.urdf from UR's published DH table.
+"""Generate configs/robots/ur5e.urdf from UR's published DH table, the fitted capsules and
+the CAD meshes.
 
 The URDF is the single source of truth for the UR5e model: pinocchio, coal, PyBullet and
-Rerun all load it. This script only exists so the numbers below can be reviewed in one place;
-run it after editing them and commit both files (tests/test_robot_model.py checks that the
-committed URDF reproduces UR's DH forward kinematics).
+Rerun all load it. This script only exists so the numbers can be reviewed in one place; run
+it after editing them and commit both files (tests/test_robot_model.py checks that the
+committed URDF reproduces UR's DH forward kinematics and the capsule file).
 
 Frames
 ------
@@ -15,16 +16,22 @@ rotated by pi about z). ``flange`` is UR's tool flange (tool0 with no TCP offset
 
 Collision geometry
 ------------------
-Capsules that enclose the real arm's housings and tubes with at least 5 mm to spare
-(checked against a published sphere approximation of UR's meshes, mapped through the ROS
-ur_description frames). Capsules keep
-distances and their gradients cheap and smooth. Pinocchio ignores URDF ``<capsule>``; the
-planner parses these elements itself and adds coal capsules (planner/robot.py).
+Capsules fitted to UR's CAD meshes by ``tools/fit_capsules.py`` (several per link: the joint
+housings, the stubs that join them to the tubes, the tubes), read from
+``configs/robots/ur5e_capsules.toml``. Capsules keep distances and their gradients cheap and
+smooth. Pinocchio ignores URDF ``<capsule>``; the planner parses these elements itself
+(planner/robot.py). PyBullet collides with the same capsules.
+
+Visual geometry
+---------------
+UR's CAD meshes (``configs/robots/meshes/ur5e``, decimated by ``tools/export_meshes.py``), one
+visual element per coloured part, so Rerun shows the arm as it looks.
 """
 
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -54,27 +61,26 @@ EFFORT = [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]
 # UR's published link masses (kg) for the UR5e dynamics model.
 MASS = [4.0, 3.761, 8.058, 2.846, 1.37, 1.3, 0.365]
 
-# Capsules per link: (name, p0, p1, radius) in the link frame (m).
-CAPSULES: dict[str, list[tuple[str, tuple[float, float, float], tuple[float, float, float], float]]] = {
-    # Base Ø149 mm plus the shoulder-pan housing up to the shoulder; the bottom cap reaches
-    # below the floor, which is fine: the base is bolted to it.
-    "base_link": [("base", (0.0, 0.0, 0.03), (0.0, 0.0, 0.11), 0.080)],
-    # Shoulder-lift housing, along the lift axis (-y of this frame) at shoulder height.
-    "shoulder_link": [("shoulder", (0.0, 0.015, 0.1625), (0.0, -0.07, 0.1625), 0.105)],
-    # Upper-arm tube with both joint housings, offset 0.138 m along the lift axis.
-    "upper_arm_link": [("upper_arm", (0.0, 0.0, 0.14), (-0.425, 0.0, 0.14), 0.088)],
-    # Elbow housing (along the elbow axis) and the forearm tube, offset 0.007 m.
-    "forearm_link": [
-        ("elbow", (0.0, 0.0, -0.005), (0.0, 0.0, 0.045), 0.088),
-        ("forearm", (-0.05, 0.0, 0.008), (-0.3922, 0.0, 0.0), 0.077),
-    ],
-    # Wrist 1 housing along its axis up to the wrist-2 axis, which it partly carries.
-    "wrist_1_link": [("wrist_1", (0.0, 0.0, 0.07), (0.0, 0.0, 0.13), 0.078)],
-    # Wrist 2 housing along its axis up to the wrist-3 axis.
-    "wrist_2_link": [("wrist_2", (0.0, 0.0, 0.055), (0.0, 0.0, 0.0997), 0.082)],
-    # Wrist 3 housing and tool flange (Ø63 mm) along the tool axis.
-    "wrist_3_link": [("wrist_3", (0.0, 0.0, 0.045), (0.0, 0.0, 0.09), 0.050)],
-}
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "robots"
+CAPSULE_FILE = CONFIGS / "ur5e_capsules.toml"
+MESH_DIR = CONFIGS / "meshes" / "ur5e"
+
+
+def read_capsules(path: Path = CAPSULE_FILE) -> dict[str, list[tuple[str, tuple, tuple, float]]]:
+    """Capsules per link: (name, p0, p1, radius) in the link frame (m), from the fit."""
+    out: dict[str, list] = {link: [] for link in LINKS}
+    for c in tomllib.loads(path.read_text())["capsules"]:
+        out[c["link"]].append((c["name"], tuple(c["p0"]), tuple(c["p1"]), float(c["radius"])))
+    return out
+
+
+def read_visuals(mesh_dir: Path = MESH_DIR) -> dict[str, list[tuple[str, tuple]]]:
+    """Visual mesh parts per link: (file relative to the URDF, rgba)."""
+    out: dict[str, list] = {link: [] for link in LINKS}
+    for part in tomllib.loads((mesh_dir / "manifest.toml").read_text())["parts"]:
+        rel = (mesh_dir / part["file"]).relative_to(CONFIGS)
+        out[part["link"]].append((str(rel), tuple(part["rgba"])))
+    return out
 
 
 def _rpy_z_to(direction: np.ndarray) -> tuple[float, float, float]:
@@ -104,29 +110,40 @@ def _inertia_xml(mass: float, capsules: list) -> str:
             f'    </inertial>\n')
 
 
-def _capsule_xml(tag: str, name: str, p0, p1, radius: float) -> str:
+def _capsule_xml(name: str, p0, p1, radius: float) -> str:
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     mid = (p0 + p1) / 2
     length = float(np.linalg.norm(p1 - p0))
-    r, p, y = _rpy_z_to(p1 - p0)
-    color = '\n      <material name="ur_grey"/>' if tag == "visual" else ""
-    return (f'    <{tag} name="{name}">\n'
+    r, p, y = _rpy_z_to(p1 - p0) if length > 1e-9 else (0.0, 0.0, 0.0)
+    return (f'    <collision name="{name}">\n'
             f'      <origin xyz="{_f(mid[0])} {_f(mid[1])} {_f(mid[2])}" rpy="{_f(r)} {_f(p)} {_f(y)}"/>\n'
-            f'      <geometry><capsule radius="{_f(radius)}" length="{_f(length)}"/></geometry>{color}\n'
-            f'    </{tag}>\n')
+            f'      <geometry><capsule radius="{_f(radius)}" length="{_f(length)}"/></geometry>\n'
+            f'    </collision>\n')
 
 
-def build_urdf() -> str:
+def _mesh_xml(index: int, link: str, filename: str, rgba: tuple) -> str:
+    color = " ".join(f"{c:g}" for c in rgba)
+    return (f'    <visual name="{link}_visual_{index}">\n'
+            f'      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+            f'      <geometry><mesh filename="{filename}"/></geometry>\n'
+            f'      <material name="{link}_visual_{index}"><color rgba="{color}"/></material>\n'
+            f'    </visual>\n')
+
+
+def build_urdf(capsules: dict | None = None, visuals: dict | None = None) -> str:
+    capsules = read_capsules() if capsules is None else capsules
+    visuals = read_visuals() if visuals is None else visuals
     out = ['<?xml version="1.0"?>\n',
-           "<!-- Generated by tools/gen_ur5e_urdf.py from UR's published DH parameters. Do not edit. -->\n",
-           '<robot name="ur5e">\n',
-           '  <material name="ur_grey"><color rgba="0.7 0.72 0.75 1"/></material>\n']
+           "<!-- Generated by tools/gen_ur5e_urdf.py from UR's published DH parameters, the capsules\n"
+           "     fitted to UR's CAD meshes (ur5e_capsules.toml) and the meshes. Do not edit. -->\n",
+           '<robot name="ur5e">\n']
     for k, link in enumerate(LINKS):
         out.append(f'  <link name="{link}">\n')
-        out.append(_inertia_xml(MASS[k], CAPSULES[link]))
-        for name, p0, p1, radius in CAPSULES[link]:
-            out.append(_capsule_xml("visual", name, p0, p1, radius))
-            out.append(_capsule_xml("collision", name, p0, p1, radius))
+        out.append(_inertia_xml(MASS[k], capsules[link]))
+        for i, (filename, rgba) in enumerate(visuals[link]):
+            out.append(_mesh_xml(i, link, filename, rgba))
+        for name, p0, p1, radius in capsules[link]:
+            out.append(_capsule_xml(name, p0, p1, radius))
         out.append("  </link>\n")
     out.append('  <link name="flange"/>\n')
     for k, joint in enumerate(JOINTS):
