@@ -108,7 +108,7 @@ def parse_problem_request(payload: bytes, robot, *, allow_wait: bool) -> Problem
     ``{"problem": <table or TOML text>, "time_limit"?, "max_iterations"?, "wait"? (run), "id"?}``.
     Parsed and validated like a file: schema, limits, start/goal collisions (ProblemError ->
     ``bad_problem`` naming the field)."""
-    from planner.collision import check_problem_states
+    from planner.states import check_states
 
     text = _text(payload)
     options: dict[str, Any] = {}
@@ -136,8 +136,7 @@ def parse_problem_request(payload: bytes, robot, *, allow_wait: bool) -> Problem
                                        or max_iterations <= 0):
         raise RequestError("bad_request", "must be a positive integer", "max_iterations")
     try:
-        problem = parse_problem(raw, default_name="remote", robot=robot)
-        check_problem_states(problem)
+        problem = check_states(parse_problem(raw, default_name="remote", robot=robot))
     except ProblemError as exc:
         raise RequestError("bad_problem", str(exc), exc.field) from None
     except RecursionError:

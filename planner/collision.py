@@ -90,27 +90,45 @@ class _Geometry:
     exact_below: float  # exact distances below this bounding-sphere gap
 
 
-def _capsule_geometry(arm: ArmModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    caps = arm.capsules
-    return (np.array([c.p0 for c in caps]), np.array([c.p1 for c in caps]),
-            np.array([c.radius for c in caps]), np.array([c.joint for c in caps], dtype=int))
-
-
 class CellCollision:
-    """Collision model of one problem's cell (arms at their bases, floor, obstacles)."""
+    """Collision model of one problem's cell (arms at their bases, floor, obstacles).
+
+    Arms may carry different tools, so each arm has its own capsules: the arm model's, in the
+    same order on every arm, then its tool's. They are laid out in C slots per arm (the most
+    any arm has); the slots an arm does not fill are ``valid`` False and every pair with one
+    is skipped (distance +inf). Per-capsule arrays are (N, C, ...) where the arms differ
+    (ends, radii, names) and (C,) where they cannot (``joint``: tool capsules are on wrist 3).
+    """
 
     def __init__(self, problem: Problem, cull_distance: float = 0.25):
-        arm = problem.robot
-        self.arm = arm
-        self.n_arms = problem.n_arms
+        self.arm = problem.robot  # the bare arm: kinematics and limits
+        models = problem.arm_models
+        self.arm_models = models
+        self.n_arms = n = problem.n_arms
         self.bases = np.array([base_transform(a.base) for a in problem.arms])
         self.cull_distance = cull_distance
-        self.p0, self.p1, self.radius, self.joint = _capsule_geometry(arm)
-        self.capsule_names = [c.name for c in arm.capsules]
-        self.moving = arm.moving_capsules
-        self.static = arm.base_capsules
-        self.self_pairs = arm.self_pairs
-        n = self.n_arms
+        C = max(len(m.capsules) for m in models)
+        bare = len(self.arm.capsules)
+        self.p0, self.p1 = np.zeros((n, C, 3)), np.zeros((n, C, 3))
+        self.radius = np.zeros((n, C))
+        self.valid = np.zeros((n, C), bool)
+        self.joint = np.full(C, DOF, dtype=int)  # unfilled slots: on wrist 3, like tools
+        self.capsule_names = [[""] * C for _ in range(n)]
+        for a, m in enumerate(models):
+            for c, cap in enumerate(m.capsules):
+                self.p0[a, c], self.p1[a, c], self.radius[a, c] = cap.p0, cap.p1, cap.radius
+                self.valid[a, c] = True
+                self.capsule_names[a][c] = cap.name
+                if c < bare and cap.joint != self.arm.capsules[c].joint:
+                    raise ValueError("every arm's capsules must start with the arm model's")
+                self.joint[c] = cap.joint
+        self.moving = np.nonzero(self.joint > 0)[0]
+        self.static = np.nonzero(self.joint == 0)[0]
+        # self pairs: the union over the arms; self_valid (N, K) says which an arm has
+        pair_sets = [{(int(i), int(j)) for i, j in m.self_pairs} for m in models]
+        self.self_pairs = np.array(sorted(set().union(*pair_sets)), dtype=int).reshape(-1, 2)
+        self.self_valid = np.array([[tuple(p) in ps for p in self.self_pairs.tolist()]
+                                    for ps in pair_sets], dtype=bool).reshape(n, -1)
         self.arm_pairs = np.array([(a, b) for a in range(n) for b in range(a + 1, n)],
                                   dtype=int).reshape(-1, 2)
         grid = np.array(np.meshgrid(self.moving, self.moving, indexing="ij")).reshape(2, -1).T
@@ -124,9 +142,9 @@ class CellCollision:
         others: list[tuple] = [("floor",)]
         for b in range(n):
             for c in self.static:
-                seg0.append(transform_points(self.bases[b], self.p0[c]))
-                seg1.append(transform_points(self.bases[b], self.p1[c]))
-                rad.append(self.radius[c])
+                seg0.append(transform_points(self.bases[b], self.p0[b, c]))
+                seg1.append(transform_points(self.bases[b], self.p1[b, c]))
+                rad.append(self.radius[b, c])
                 owner.append(b)
                 others.append(("base", b, int(c)))
         for o, obs in enumerate(problem.obstacles):
@@ -155,10 +173,14 @@ class CellCollision:
                           for o in self.coal_obstacles]
         self._coal_centers = np.array([o.center for o in self.coal_obstacles]).reshape(-1, 3)
         self._coal_bound = np.array([o.bounding_radius() for o in self.coal_obstacles])
-        self._capsule_shapes = [coal.Capsule(float(c.radius), c.length) for c in arm.capsules]
-        self._capsule_frames = np.array([c.local_frame for c in arm.capsules])
+        self._capsule_shapes = [[coal.Capsule(float(c.radius), c.length) for c in m.capsules]
+                                for m in models]
+        self._capsule_frames = np.tile(np.eye(4), (n, C, 1, 1))
+        for a, m in enumerate(models):
+            for c, cap in enumerate(m.capsules):
+                self._capsule_frames[a, c] = cap.local_frame
         # Bounding spheres (centre = axis midpoint) for the broad phase.
-        self.bound_radius = np.array([c.length / 2 + c.radius for c in arm.capsules])
+        self.bound_radius = np.linalg.norm(self.p1 - self.p0, axis=-1) / 2 + self.radius  # (N, C)
         self.static_mid = (self.static_p0 + self.static_p1) / 2
         self.static_bound = np.linalg.norm(self.static_p1 - self.static_p0, axis=-1) / 2 + self.static_r
         self._request = coal.DistanceRequest()
@@ -172,15 +194,17 @@ class CellCollision:
     def _build_pair_table(self) -> None:
         """One table of every capsule pair for the compiled narrow phase, in group order:
         self (arm, pair), inter (arm pair, pair), env static (arm, moving capsule, static)."""
-        n, C = self.n_arms, len(self.radius)
-        S, mv = len(self.static_r), self.moving
+        n, C = self.n_arms, self.radius.shape[1]
+        S, mv, ok = len(self.static_r), self.moving, self.valid
         rows = []  # (capsule a, capsule b, arm a, arm b, skip); capsule index arm * C + c
         for arm in range(n):
-            rows += [(arm * C + a, arm * C + b, arm, arm, False) for a, b in self.self_pairs]
+            rows += [(arm * C + a, arm * C + b, arm, arm, not self.self_valid[arm, k])
+                     for k, (a, b) in enumerate(self.self_pairs)]
         for ia, ib in self.arm_pairs:
-            rows += [(ia * C + a, ib * C + b, ia, ib, False) for a, b in self.inter_caps]
+            rows += [(ia * C + a, ib * C + b, ia, ib, not (ok[ia, a] and ok[ib, b]))
+                     for a, b in self.inter_caps]
         for arm in range(n):
-            rows += [(arm * C + c, n * C + o, arm, 0, bool(self.own_static[arm, o]))
+            rows += [(arm * C + c, n * C + o, arm, 0, bool(self.own_static[arm, o]) or not ok[arm, c])
                      for c in mv for o in range(S)]
         table = np.array(rows, dtype=object).reshape(-1, 5)
         self._cap_a = table[:, 0].astype(np.int64)
@@ -192,8 +216,8 @@ class CellCollision:
         self._joint_b = np.where(self._cap_b < n * C, self.joint[self._cap_b % C], 0)  # static: 0
         self._n_self = n * len(self.self_pairs)
         self._n_inter = len(self.arm_pairs) * len(self.inter_caps)
-        self._tile_bound = np.tile(self.bound_radius, n)
-        self._tile_radius = np.tile(self.radius, n)
+        self._tile_bound = self.bound_radius.ravel()
+        self._tile_radius = self.radius.ravel()
 
     def self_pair_motion(self, n_joints: int = DOF) -> tuple[np.ndarray, np.ndarray]:
         """For each self pair: its capsule on the later link (K,) and which of the first
@@ -281,12 +305,13 @@ class CellCollision:
         both from ``_capsule_groups``) and the coal obstacles. Entry k of an arm is moving
         capsule k // n_other against other thing k % n_other (``env_others``' order)."""
         mv = self.moving
-        p0, p1, r = geo.w0[:, :, mv], geo.w1[:, :, mv], self.radius[mv]  # (M, N, Cm, 3)
+        p0, p1, r = geo.w0[:, :, mv], geo.w1[:, :, mv], self.radius[:, mv]  # (M, N, Cm, 3)
         m, n_arms, cm = p0.shape[:3]
+        missing = ~self.valid[:, mv]  # (N, Cm): slots an arm does not fill
 
         # Floor: the lower end of the axis, normal pointing down. Always exact (cheap).
         low = np.where((p0[..., 2] <= p1[..., 2])[..., None], p0, p1)
-        d_floor = (low[..., 2] - r)[..., None]
+        d_floor = np.where(missing, np.inf, low[..., 2] - r)[..., None]
 
         # Boxes and cylinders through coal, behind a bounding-sphere broad phase.
         k = len(self.coal_obstacles)
@@ -294,11 +319,12 @@ class CellCollision:
         d_coal = np.zeros((m, n_arms, cm, 0))
         if k:
             gap = (np.linalg.norm(geo.mid[:, :, mv, None] - self._coal_centers, axis=-1)
-                   - self.bound_radius[mv][:, None] - self._coal_bound)
+                   - self.bound_radius[:, mv][..., None] - self._coal_bound)
+            gap[:, missing] = np.inf
             d_coal = gap.copy()
             close = np.argwhere(gap < min(geo.exact_below, self.cull_distance))
             if len(close):
-                cap_pose = geo.link_pose[:, :, mv] @ self._capsule_frames[mv]  # (M, N, Cm, 4, 4)
+                cap_pose = geo.link_pose[:, :, mv] @ self._capsule_frames[:, mv]  # (M, N, Cm, 4, 4)
                 req, res = self._request, self._result
                 tf = coal.Transform3s()
                 for (t, a, c, o) in close:
@@ -306,7 +332,7 @@ class CellCollision:
                     tf.setRotation(pose[:3, :3])
                     tf.setTranslation(pose[:3, 3])
                     res.clear()
-                    dist = coal.distance(self._capsule_shapes[mv[c]], tf, self._coal_geoms[o],
+                    dist = coal.distance(self._capsule_shapes[a][mv[c]], tf, self._coal_geoms[o],
                                          self._coal_tfs[o], req, res)
                     d_coal[t, a, c, o] = dist
                     if geo.gradients and dist < geo.threshold:
@@ -349,17 +375,17 @@ class CellCollision:
         w0, w1, link_pose = axes
         if group == "self":
             a, b = self.self_pairs[k, 0], self.self_pairs[k, 1]
-            return capsule_capsule(w0[rows, g, a], w1[rows, g, a], self.radius[a],
-                                   w0[rows, g, b], w1[rows, g, b], self.radius[b])[0]
+            return capsule_capsule(w0[rows, g, a], w1[rows, g, a], self.radius[g, a],
+                                   w0[rows, g, b], w1[rows, g, b], self.radius[g, b])[0]
         if group == "inter":
             ia, ib = self.arm_pairs[g, 0], self.arm_pairs[g, 1]
             a, b = self.inter_caps[k, 0], self.inter_caps[k, 1]
-            return capsule_capsule(w0[rows, ia, a], w1[rows, ia, a], self.radius[a],
-                                   w0[rows, ib, b], w1[rows, ib, b], self.radius[b])[0]
+            return capsule_capsule(w0[rows, ia, a], w1[rows, ia, a], self.radius[ia, a],
+                                   w0[rows, ib, b], w1[rows, ib, b], self.radius[ib, b])[0]
         n_other = len(self.env_others)
         cap = self.moving[k // n_other]
         other = k % n_other
-        p0, p1, r = w0[rows, g, cap], w1[rows, g, cap], self.radius[cap]
+        p0, p1, r = w0[rows, g, cap], w1[rows, g, cap], self.radius[g, cap]
         d = np.empty(len(rows))
         floor = other == 0
         d[floor] = np.minimum(p0[floor, 2], p1[floor, 2]) - r[floor]
@@ -371,28 +397,29 @@ class CellCollision:
         req, res = self._request, self._result
         tf = coal.Transform3s()
         for e in np.nonzero(other > n_static)[0]:
-            pose = link_pose[rows[e], g[e], cap[e]] @ self._capsule_frames[cap[e]]
+            pose = link_pose[rows[e], g[e], cap[e]] @ self._capsule_frames[g[e], cap[e]]
             tf.setRotation(pose[:3, :3])
             tf.setTranslation(pose[:3, 3])
             res.clear()
             j = other[e] - 1 - n_static
-            d[e] = coal.distance(self._capsule_shapes[cap[e]], tf, self._coal_geoms[j],
+            d[e] = coal.distance(self._capsule_shapes[g[e]][cap[e]], tf, self._coal_geoms[j],
                                  self._coal_tfs[j], req, res)
+        d[~self.valid[g, cap]] = np.inf
         return d
 
     # ----------------------------------------------------------------------------------------
     def describe_entry(self, group: str, g: int, k: int) -> str:
         """Human-readable name of pair k of arm (or arm pair, for ``inter``) g of a group."""
-        arm_names = self.arm_names
+        arm_names, names = self.arm_names, self.capsule_names
         if group == "self":
             i, j = self.self_pairs[k]
-            return f"self-collision {arm_names[g]}/{self.capsule_names[i]} vs {arm_names[g]}/{self.capsule_names[j]}"
+            return f"self-collision {arm_names[g]}/{names[g][i]} vs {arm_names[g]}/{names[g][j]}"
         if group == "inter":
             a, b = self.arm_pairs[g]
             i, j = self.inter_caps[k]
-            return f"{arm_names[a]}/{self.capsule_names[i]} vs {arm_names[b]}/{self.capsule_names[j]}"
+            return f"{arm_names[a]}/{names[a][i]} vs {arm_names[b]}/{names[b][j]}"
         n_other = len(self.env_others)
-        return (f"{arm_names[g]}/{self.capsule_names[self.moving[k // n_other]]} vs "
+        return (f"{arm_names[g]}/{names[g][self.moving[k // n_other]]} vs "
                 f"{self.env_names[k % n_other]}")
 
     def worst_entry(self, dist: CellDistances, index: int) -> tuple[str, int, int, float]:
@@ -425,27 +452,33 @@ class CellCollision:
 
 def _capsule_world(poses: np.ndarray, joint: np.ndarray, p0: np.ndarray, p1: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """World capsule axis ends w0, w1 and midpoints (..., C, 3), and the joints' Plucker
-    moments axis x origin (..., 6, 3), from link poses (..., 7, 4, 4)."""
+    """World capsule axis ends w0, w1 and midpoints (..., N, C, 3), and the joints' Plucker
+    moments axis x origin (..., N, 6, 3), from link poses (..., N, 7, 4, 4) of N arms whose
+    capsule ends in their link frames are p0, p1 (N, C, 3)."""
     lead = poses.shape[:-3]
     flat = np.ascontiguousarray(poses.reshape(-1, DOF + 1, 4, 4))
     C = len(joint)
+    p0 = np.ascontiguousarray(np.asarray(p0, float).reshape(-1, C, 3))
+    p1 = np.ascontiguousarray(np.asarray(p1, float).reshape(-1, C, 3))
+    if lead[-1] % len(p0):
+        raise ValueError("capsule ends must be given per arm")
     w0, w1, mid = (np.empty((len(flat), C, 3)) for _ in range(3))
     moments = np.empty((len(flat), DOF, 3))
-    _capsule_world_kernel(flat, joint, np.ascontiguousarray(p0), np.ascontiguousarray(p1),
-                          w0, w1, mid, moments)
+    _capsule_world_kernel(flat, joint, p0, p1, w0, w1, mid, moments)
     return (w0.reshape(lead + (C, 3)), w1.reshape(lead + (C, 3)), mid.reshape(lead + (C, 3)),
             moments.reshape(lead + (DOF, 3)))
 
 
 @njit(cache=True, fastmath=True)
 def _capsule_world_kernel(poses, joint, p0, p1, w0, w1, mid, moments) -> None:
+    n_arms = p0.shape[0]  # poses are ordered (..., arm): configuration i is arm i % n_arms
     for i in range(poses.shape[0]):
+        arm = i % n_arms
         for c in range(joint.shape[0]):
             T = poses[i, joint[c]]
             for r in range(3):
-                a = T[r, 0] * p0[c, 0] + T[r, 1] * p0[c, 1] + T[r, 2] * p0[c, 2] + T[r, 3]
-                b = T[r, 0] * p1[c, 0] + T[r, 1] * p1[c, 1] + T[r, 2] * p1[c, 2] + T[r, 3]
+                a = T[r, 0] * p0[arm, c, 0] + T[r, 1] * p0[arm, c, 1] + T[r, 2] * p0[arm, c, 2] + T[r, 3]
+                b = T[r, 0] * p1[arm, c, 0] + T[r, 1] * p1[arm, c, 1] + T[r, 2] * p1[arm, c, 2] + T[r, 3]
                 w0[i, c, r], w1[i, c, r], mid[i, c, r] = a, b, 0.5 * (a + b)
         for k in range(DOF):
             T = poses[i, k + 1]  # joint k+1 turns about this frame's z axis through its origin
@@ -463,13 +496,21 @@ def _coal_shape(obs: Obstacle) -> coal.CollisionGeometry:
     return coal.Sphere(float(obs.radius))
 
 
-def check_problem_states(problem: Problem, clearance: float = 0.0) -> None:
-    """Reject a problem whose start or goal state is in collision (ProblemError)."""
+def check_problem_states(problem: Problem) -> list[str]:
+    """Reject a problem whose start or goal touches or penetrates anything (ProblemError,
+    naming the closest pair); return a warning for each one that is closer than the problem's
+    clearance without touching (the plan may then be that close near it)."""
     cell = CellCollision(problem)
+    warnings = []
     for key in ("start", "goal"):
         q = np.array([[getattr(a, key) for a in problem.arms]])
         dist = cell.evaluate(q, gradients=False)
-        if dist.minimum() < clearance:
+        d = dist.minimum()
+        if d <= 0.0:
             involved = cell.worst_arm(dist, 0) or list(range(problem.n_arms))
             where = ", ".join(f"arms[{a}].{key}" for a in involved)
             raise ProblemError(where, f"in collision: {cell.describe_worst(dist, 0)}")
+        if d < problem.clearance:
+            warnings.append(f"the {key} is inside the {problem.clearance:g} m clearance: "
+                            f"{cell.describe_worst(dist, 0)}; the plan may be that close near it")
+    return warnings

@@ -2,7 +2,8 @@
 
 Player i (arm i) pays, at every knot, weighted by dt:
 
-* self-collision: sum over its non-adjacent capsule pairs of 1/2 w_s max(0, d_s - d)^2;
+* self-collision: sum over its non-adjacent capsule pairs of 1/2 w_s max(0, d_s - d)^2, with
+  d_s the problem's clearance plus ``CostWeights.safety_margin``;
 * inter-arm: sum over its capsules and every other arm's of 1/2 w_t max(0, d_s - d)^2;
 * environment: sum over its capsules and the floor / obstacles / other bases of
   1/2 w_e max(0, d_s - d)^2;
@@ -36,7 +37,7 @@ from .robot import DOF
 
 @dataclass(frozen=True)
 class CostWeights:
-    safety_margin: float = 0.05  # d_s (m)
+    safety_margin: float = 0.04  # m: d_s is the problem's clearance plus this
     # Collision samples per step (None: from the thinnest geometry, see GameCost); the solver
     # doubles it when a contact falls between samples.
     collision_substeps: int | None = None
@@ -111,7 +112,7 @@ class GameCost:
         cannot skip over the thinnest thing in the cell (capsules, obstacles) between samples."""
         if weights.collision_substeps is not None:
             return max(1, int(weights.collision_substeps))
-        sizes = [2 * c.radius for c in problem.robot.capsules]
+        sizes = [2 * c.radius for m in problem.arm_models for c in m.capsules if c.radius > 0]
         for o in problem.obstacles:
             if o.type == "box":
                 sizes.append(float(np.min(o.size)))
@@ -126,7 +127,7 @@ class GameCost:
         T = U.shape[0]
         q, qd = split_state(X, N)  # (T+1, N, 6)
         u = U.reshape(T, N, DOF)
-        ds = w.safety_margin
+        ds = self.problem.clearance + w.safety_margin
         S = self.substeps
         # Collision samples: S per interval at tau = 0, dt/S, ..., plus the final knot. Sample j
         # belongs to knot t = j // S and sits tau after it, at q_t + tau qd_t: a function of the

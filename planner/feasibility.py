@@ -47,14 +47,13 @@ from .collision import CellCollision, _capsule_world
 from .kinematics import axis_reach_bounds, forward_kinematics
 from .problem import Problem, parse_problem
 from .robot import DOF, ArmModel, base_transform
-from .solver import PlannerOptions
 
 POSITIONAL_JOINTS = 3  # pan, lift, elbow: what the kept geometry depends on
 
 
 @dataclass(frozen=True)
 class CertificateSettings:
-    clearance: float = PlannerOptions.validation_clearance  # m: what the validator demands
+    clearance: float | None = None  # m: what the validator demands (None: the problem's)
     coarse: int = 32  # cubes per 2 pi at the first level (even)
     cells: int = 256  # cubes per 2 pi at the finest level: coarse * 2^k
     chunk: int = 4096  # configurations per CellCollision.evaluate call
@@ -159,7 +158,8 @@ def relaxed_problem(problem: Problem, index: int, arm: ArmModel) -> Problem:
     """Arm ``index`` (as ``arm``: its positional capsules) with the obstacles and the other
     arms' ``always_occupied`` volumes."""
     data = problem.to_dict()
-    data["arms"] = [data["arms"][index]]
+    # the arm's tool is on its wrist, which the relaxation leaves out anyway
+    data["arms"] = [{k: v for k, v in data["arms"][index].items() if k != "tool"}]
     data["obstacles"] = list(data.get("obstacles", [])) + always_occupied(problem, index)
     return parse_problem(data, robot=arm)
 
@@ -338,6 +338,8 @@ def certify_arm(problem: Problem, arm_index: int,
                 settings: CertificateSettings = CertificateSettings()) -> ArmCertificate:
     """Try to prove that arm ``arm_index`` cannot move from its start to its goal."""
     started = time.perf_counter()
+    if settings.clearance is None:
+        settings = dataclasses.replace(settings, clearance=problem.clearance)
     arm = reduced_arm(problem.robot)
     cell = CellCollision(relaxed_problem(problem, arm_index, arm))
     blocked, evaluated = blocked_cubes(cell, displacement_bounds(arm), settings)

@@ -1,27 +1,33 @@
 """Planning problems: the TOML/JSON schema, parsed and validated once into frozen values.
 
 Schema (see README): top level ``name`` (optional), ``dt`` (s, default 0.1), ``horizon``
-(s, default 5.0), ``[[arms]]`` with ``name``, ``base`` [x, y, z, yaw], ``start`` and ``goal``
-(6 joint angles, UR order), and ``[[obstacles]]`` of type box (center, size), sphere (center,
-radius) or cylinder (center, radius, length; axis along world z). The floor z = 0 is always an
-obstacle. Every error names the offending field.
+(s, default 5.0), ``clearance`` (m, default 0.01: how close the capsules may come),
+``[[arms]]`` with ``name``, ``base`` [x, y, z, yaw], ``start`` and ``goal`` (6 joint angles,
+UR order) and an optional ``tool`` (planner/tool.py), and ``[[obstacles]]`` of type box
+(center, size), sphere (center, radius) or cylinder (center, radius, length; axis along world
+z). The floor z = 0 is always an obstacle. Every error names the offending field.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .robot import DOF, ArmModel, load_arm_model
+from .tool import Tool, ToolError, parse_tool, tool_to_dict
 
 DEFAULT_DT = 0.1
 DEFAULT_HORIZON = 5.0
+DEFAULT_CLEARANCE = 0.01  # m
+MAX_CLEARANCE = 0.2  # m
 MAX_STEPS = 2000
 MAX_ARMS = 8
 MAX_OBSTACLES = 256
@@ -66,12 +72,14 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """One arm of the cell: its name, UR base pose [x, y, z, yaw], start and goal (rad)."""
+    """One arm of the cell: its name, UR base pose [x, y, z, yaw], start and goal (rad), and
+    the tool on its flange (None: a bare flange)."""
 
     name: str
     base: np.ndarray
     start: np.ndarray
     goal: np.ndarray
+    tool: Tool | None = None
 
 
 @dataclass(frozen=True)
@@ -82,6 +90,14 @@ class Problem:
     arms: tuple[ArmSpec, ...]
     obstacles: tuple[Obstacle, ...] = ()
     robot: ArmModel = field(default_factory=load_arm_model, compare=False, repr=False)
+    clearance: float = DEFAULT_CLEARANCE  # m: how close any two capsules may come
+    warnings: tuple[str, ...] = field(default=(), compare=False)  # from loading (start/goal close)
+
+    @cached_property
+    def arm_models(self) -> tuple[ArmModel, ...]:
+        """Each arm's model: the robot with that arm's tool."""
+        bare = self.robot.bare or self.robot
+        return tuple(bare.with_tool(a.tool) for a in self.arms)
 
     @property
     def steps(self) -> int:
@@ -93,21 +109,28 @@ class Problem:
         return len(self.arms)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name, "dt": self.dt, "horizon": self.horizon,
-            "arms": [{"name": a.name, "base": a.base.tolist(), "start": a.start.tolist(),
-                      "goal": a.goal.tolist()} for a in self.arms],
-            "obstacles": [o.to_dict() for o in self.obstacles],
-        }
+        arms = []
+        for a in self.arms:
+            arm = {"name": a.name, "base": a.base.tolist(), "start": a.start.tolist(),
+                   "goal": a.goal.tolist()}
+            if a.tool is not None:
+                arm["tool"] = tool_to_dict(a.tool)
+            arms.append(arm)
+        return {"name": self.name, "dt": self.dt, "horizon": self.horizon,
+                "clearance": self.clearance, "arms": arms,
+                "obstacles": [o.to_dict() for o in self.obstacles]}
 
     def to_toml(self) -> str:
         """The problem in the file format (round-trips through ``parse_problem``)."""
         def arr(v) -> str:
             return "[" + ", ".join(repr(float(x)) for x in v) + "]"
-        lines = [f"name = {_toml_str(self.name)}", f"dt = {self.dt!r}", f"horizon = {self.horizon!r}"]
+        lines = [f"name = {_toml_str(self.name)}", f"dt = {self.dt!r}", f"horizon = {self.horizon!r}",
+                 f"clearance = {self.clearance!r}"]
         for a in self.arms:
             lines += ["", "[[arms]]", f"name = {_toml_str(a.name)}", f"base = {arr(a.base)}",
                       f"start = {arr(a.start)}", f"goal = {arr(a.goal)}"]
+            if a.tool is not None:
+                lines.append(f"tool = {_toml_inline(tool_to_dict(a.tool))}")
         for o in self.obstacles:
             lines += ["", "[[obstacles]]", f'type = "{o.type}"', f"center = {arr(o.center)}"]
             if o.type == "box":
@@ -117,6 +140,17 @@ class Problem:
             if o.type == "cylinder":
                 lines.append(f"length = {float(o.length)!r}")
         return "\n".join(lines) + "\n"
+
+
+def _toml_inline(value: Any) -> str:
+    """A value as an inline TOML expression (tables, lists, strings, numbers)."""
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_inline(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_inline(v) for v in value) + "]"
+    if isinstance(value, str):
+        return _toml_str(value)
+    return repr(float(value)) if isinstance(value, float) else repr(value)
 
 
 def _toml_str(s: str) -> str:
@@ -183,16 +217,19 @@ def parse_problem(data: dict[str, Any], default_name: str = "problem",
     """Validate a decoded problem (from TOML or JSON) into a ``Problem``.
 
     Checks structure, types, finiteness, lengths, limits and names; collisions of the start
-    and goal states are checked by ``planner.collision.check_problem_states`` (``load_problem``
+    and goal states are checked by ``planner.states.check_states`` (``load_problem``
     does both).
     """
     robot = robot or load_arm_model()
-    _check_keys(data, {"name", "dt", "horizon", "arms", "obstacles"}, {"arms"}, "")
+    _check_keys(data, {"name", "dt", "horizon", "clearance", "arms", "obstacles"}, {"arms"}, "")
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name.strip():
         raise ProblemError("name", "must be a non-empty string")
     dt = _number(data.get("dt", DEFAULT_DT), "dt", positive=True)
     horizon = _number(data.get("horizon", DEFAULT_HORIZON), "horizon", positive=True)
+    clearance = _number(data.get("clearance", DEFAULT_CLEARANCE), "clearance")
+    if not 0.0 <= clearance <= MAX_CLEARANCE:
+        raise ProblemError("clearance", f"must be between 0 and {MAX_CLEARANCE} m, got {clearance}")
     steps = horizon / dt
     if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
         raise ProblemError("horizon", f"must be a whole number of dt steps (horizon/dt = {steps:g})")
@@ -209,7 +246,7 @@ def parse_problem(data: dict[str, Any], default_name: str = "problem",
     for i, raw in enumerate(raw_arms):
         where = f"arms[{i}]"
         keys = {"name", "base", "start", "goal"}
-        _check_keys(raw, keys, keys, where)
+        _check_keys(raw, keys | {"tool"}, keys, where)
         arm_name = raw["name"]
         if not isinstance(arm_name, str) or not arm_name.strip() or "/" in arm_name:
             raise ProblemError(f"{where}.name", "must be a non-empty string without '/'")
@@ -227,7 +264,13 @@ def parse_problem(data: dict[str, Any], default_name: str = "problem",
                         f"{robot.joint_names[j]} = {q[j]:.4f} rad is outside the limits "
                         f"[{limits.position_lower[j]:.4f}, {limits.position_upper[j]:.4f}]")
             states[key] = q
-        arms.append(ArmSpec(arm_name, base, states["start"], states["goal"]))
+        tool = None
+        if "tool" in raw:
+            try:
+                tool = parse_tool(raw["tool"], f"{where}.tool")
+            except ToolError as exc:
+                raise ProblemError(exc.field, exc.reason) from None
+        arms.append(ArmSpec(arm_name, base, states["start"], states["goal"], tool))
     raw_obstacles = data.get("obstacles", [])
     if not isinstance(raw_obstacles, list):
         raise ProblemError("obstacles", "must be a list of [[obstacles]] tables")
@@ -235,7 +278,7 @@ def parse_problem(data: dict[str, Any], default_name: str = "problem",
         raise ProblemError("obstacles", f"at most {MAX_OBSTACLES} obstacles")
     obstacles = tuple(_parse_obstacle(o, f"obstacles[{i}]") for i, o in enumerate(raw_obstacles))
     return Problem(name=name, dt=dt, horizon=horizon, arms=tuple(arms), obstacles=obstacles,
-                   robot=robot)
+                   robot=robot, clearance=clearance)
 
 
 def read_problem_file(path: str | Path) -> dict[str, Any]:
@@ -263,11 +306,23 @@ def read_problem_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def load_problem(path: str | Path, robot: ArmModel | None = None) -> Problem:
-    """Read, parse and fully validate (including collisions) a problem file."""
-    from .collision import check_problem_states
+def with_clearance(problem: Problem, clearance: float | None) -> Problem:
+    """The problem with another clearance (None: unchanged); ProblemError if out of range."""
+    if clearance is None:
+        return problem
+    clearance = _number(clearance, "clearance")
+    if not 0.0 <= clearance <= MAX_CLEARANCE:
+        raise ProblemError("clearance", f"must be between 0 and {MAX_CLEARANCE} m, got {clearance}")
+    return dataclasses.replace(problem, clearance=clearance)
+
+
+def load_problem(path: str | Path, robot: ArmModel | None = None,
+                 clearance: float | None = None) -> Problem:
+    """Read, parse and fully validate a problem file: structure, values, and the start and
+    goal states (refused if anything touches; closer than the clearance: a warning, kept in
+    ``Problem.warnings``). ``clearance`` overrides the file's."""
+    from .states import check_states
 
     path = Path(path)
     problem = parse_problem(read_problem_file(path), default_name=path.stem, robot=robot)
-    check_problem_states(problem)
-    return problem
+    return check_states(with_clearance(problem, clearance))

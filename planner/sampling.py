@@ -36,11 +36,12 @@ class SamplingSettings:
     max_nodes: int = 20000  # per tree
     shortcut_rounds: int = 80
     patience: int = 20  # failed shortcut tries in a row before shortcutting stops
-    # m: clearance every edge provably keeps; the validator demands 0.01. 0.02 (the OMPL
-    # baselines') shuts narrow passages: on the cell_obs instances that nothing solved in 120 s
-    # at 0.02, 0.012 solved 5 of 20 in 60 s, and it solved 18 of the 19 the strategy had solved
-    # by sampling at 0.02 (BENCHMARKS.md). The game's refinement moves the path off the margin.
-    margin: float = 0.012
+    # m beyond the problem's clearance that every edge provably keeps (the validator demands the
+    # clearance). The OMPL baselines' 1 cm shuts narrow passages: on the cell_obs instances
+    # that nothing solved in 120 s with 2 cm (at the 1 cm clearance), 1.2 cm solved 5 of 20 in
+    # 60 s, and 18 of the 19 the strategy had solved by sampling at 2 cm (BENCHMARKS.md). The
+    # game's refinement moves the path off the margin.
+    margin: float = 0.002
     # Samples are drawn per joint within this much (rad) of the interval between the joint's
     # start and goal (and within the joint limits); None: the whole joint range.
     padding: float | None = np.pi / 2
@@ -223,7 +224,7 @@ def sample_path(problem: Problem, checker: MotionChecker | None = None, salt: in
     """A shortcut RRT-Connect path for ``problem`` (None when none is found in time), the same
     for the same problem and ``salt`` (different salts: different paths, e.g. other homotopies)."""
     s = settings or SamplingSettings()
-    checker = checker or MotionChecker(problem, margin=s.margin)
+    checker = checker or MotionChecker(problem, margin=problem.clearance + s.margin)
     seed = problem_seed(problem, salt)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()

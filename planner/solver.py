@@ -45,7 +45,6 @@ class PlannerOptions:
     collision_escalation: float = 10.0  # factor on collision weights when stuck in contact
     max_escalations: int = 3  # per initialization
     max_collision_substeps: int = 8  # finest collision sampling of the cost (per step)
-    validation_clearance: float = 0.01  # m: capsules may not come closer (they already enclose the arm)
     validation_substeps: int = 10
     goal_tolerance: float = 0.05  # rad, every joint
     rest_tolerance: float = 0.01  # rad/s, every joint at the end
@@ -154,9 +153,8 @@ class ILQGameSolver:
         self.cell = CellCollision(problem)
         self.cost = GameCost(problem, self.cell, self.options.weights)
         self.A, self.B = system_matrices(problem.n_arms, problem.dt)
-        self.validator = CellValidator(
-            problem, self.cell, clearance=self.options.validation_clearance,
-            min_substeps=self.options.validation_substeps,
+        self.validator = CellValidator(  # at the problem's clearance
+            problem, self.cell, min_substeps=self.options.validation_substeps,
             goal_tolerance=self.options.goal_tolerance, rest_tolerance=self.options.rest_tolerance)
 
     def _local_game(self, ev: CostEvaluation) -> LQGame:
@@ -169,7 +167,7 @@ class ILQGameSolver:
         o, lim = self.options, self.problem.robot.limits
         q, qd = split_state(X, self.problem.n_arms)
         goal = np.array([a.goal for a in self.problem.arms])
-        return bool(ev.distances.minimum() >= o.validation_clearance
+        return bool(self.validator.knots_clear(ev.distances, q)
                     and np.max(np.abs(q[-1] - goal)) <= o.goal_tolerance
                     and np.max(np.abs(qd[-1])) <= o.rest_tolerance
                     and np.all(np.abs(qd) <= lim.velocity))
@@ -258,7 +256,7 @@ class ILQGameSolver:
                     converged, message = True, "converged"
                     break
             if stationary:
-                sampled_contact = ev.distances.minimum() < o.validation_clearance
+                sampled_contact = not self.validator.knots_clear(ev.distances, split_state(X, N)[0])
                 colliding = sampled_contact or (report is not None and not report.collision_free)
                 if colliding and not sampled_contact and self.cost.substeps < o.max_collision_substeps:
                     # The contact falls between the cost's collision samples: sample finer.

@@ -116,7 +116,8 @@ class StrategyPlanner:
         self.stages: list[StageRecord] = []
         self._solvers: dict[int, ILQGameSolver] = {}
         self.solver = self._solver(problem.steps)
-        self.checker = MotionChecker(problem, self.solver.cell, margin=self.options.sampling.margin)
+        self.checker = MotionChecker(problem, self.solver.cell,
+                                     margin=problem.clearance + self.options.sampling.margin)
 
     # -----------------------------------------------------------------------------------------
     def remaining(self) -> float:

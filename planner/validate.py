@@ -16,6 +16,12 @@ checks
 * position limits over the continuous motion (knots and each parabola's vertex), velocity
   limits at knots (velocity is linear in between), acceleration limits;
 * the goal (every joint within ``goal_tolerance``) and rest at the end.
+
+The clearance is the problem's. A start or goal may already be closer than that (loading
+refuses only states that touch): then, for each pair that is, the plan may stay that close
+(1 mm less, for rounding) near that end -- while every arm of the pair is within
+``NEAR_END_RAD`` of its start (goal) configuration and until the pair first reaches the
+clearance -- and nowhere else. ``ValidationReport.relaxed`` says where.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from .collision import CellCollision
 from .kinematics import cross, transform_points
 from .problem import Problem
 from .robot import DOF
+
+NEAR_END_RAD = 0.2  # rad (every joint): "near" a start or goal that is inside the clearance
+END_TOLERANCE = 0.001  # m: how much closer than at the end itself the plan may come there
 
 
 @dataclass
@@ -43,11 +52,13 @@ class ValidationReport:
     issues: list[str] = field(default_factory=list)
     substep_samples: int = 0  # (pair, sub-step) distances measured
     collision_group: str = ""  # "self", "inter" or "env" for the first contact found
+    relaxed: list[str] = field(default_factory=list)  # pairs allowed inside the clearance, where
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in (
             "valid", "collision_free", "within_limits", "at_goal", "at_rest", "min_distance",
-            "max_goal_error", "max_final_speed", "issues", "substep_samples", "collision_group")}
+            "max_goal_error", "max_final_speed", "issues", "substep_samples", "collision_group",
+            "relaxed")}
 
 
 def _per_config_minimum(dist) -> np.ndarray:
@@ -61,10 +72,11 @@ class CellValidator:
     """Validates finished plans for one problem's cell."""
 
     def __init__(self, problem: Problem, cell: CellCollision | None = None,
-                 clearance: float = 0.005, min_substeps: int = 10,
+                 clearance: float | None = None, min_substeps: int = 10,
                  goal_tolerance: float = 0.05, rest_tolerance: float = 0.01):
         self.problem = problem
         self.cell = cell or CellCollision(problem)
+        clearance = problem.clearance if clearance is None else clearance
         self.clearance, self.min_substeps = clearance, min_substeps
         self.resolution = 2.0 * clearance
         self.screen_distance = 0.5  # m: exact knot distances below this bounding-sphere gap
@@ -73,13 +85,22 @@ class CellValidator:
         self.n = problem.n_arms
         # Lever-arm slack: how much downstream joints (k > j) can lengthen joint j's lever,
         # per unit path of joint k: the chain distance from joint k's origin to the capsule.
+        cell = self.cell
         steps = [float(np.linalg.norm(arm.joint_placements[k][:3, 3])) for k in range(DOF)]
-        self.chain_reach = np.zeros((len(arm.capsules), DOF))
-        for c, cap in enumerate(arm.capsules):
-            reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
-            for j in range(cap.joint - 1, -1, -1):
-                self.chain_reach[c, j] = reach
-                reach += steps[j]
+        self.chain_reach = np.zeros(cell.radius.shape + (DOF,))  # (N, C, 6)
+        for a in range(self.n):
+            for c in range(cell.radius.shape[1]):
+                reach = max(np.linalg.norm(cell.p0[a, c]), np.linalg.norm(cell.p1[a, c]))
+                for j in range(cell.joint[c] - 1, -1, -1):
+                    self.chain_reach[a, c, j] = reach
+                    reach += steps[j]
+        # The start and goal distances of every pair: those inside the clearance are allowed
+        # to stay that close near their end.
+        ends = np.array([[a.start for a in problem.arms], [a.goal for a in problem.arms]])
+        self._ends = ends
+        end_dist = cell.evaluate(ends, gradients=False)
+        self._end_d = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
+        self.relaxing = any(bool(np.any(d < clearance)) for d in self._end_d.values() if d.size)
 
     # ---------------------------------------------------------------------------------------
     def _joint_motion(self, q: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -92,14 +113,69 @@ class CellValidator:
         cell = self.cell
         frames = cell.frames(q[:-1])
         poses = frames.poses[:, :, cell.joint]
-        ends = np.stack([transform_points(poses, cell.p0), transform_points(poses, cell.p1)])
+        ends = np.stack([transform_points(poses, cell.p0), transform_points(poses, cell.p1)])  # (2,T,N,C,3)
         lever_vec = ends[:, :, :, :, None, :] - frames.origins[None, :, :, None]  # (2,T,N,C,6,3)
         lever = np.sqrt((cross(lever_vec, frames.axes[None, :, :, None]) ** 2).sum(-1)).max(0)
         moving = np.arange(1, DOF + 1)[None, :] <= cell.joint[:, None]  # (C, 6)
         # downstream slack for joint j: sum over joints k > j of path_k * chain reach_k
-        reach = path[:, :, None, :] * self.chain_reach  # (T, N, C, 6)
+        reach = path[:, :, None, :] * self.chain_reach[None]  # (T, N, C, 6)
         slack = np.cumsum(reach[..., ::-1], axis=-1)[..., ::-1] - reach
         return path[:, :, None, :] * (lever + slack) * moving
+
+    def _arms_of(self, group: str) -> list[tuple[int, ...]]:
+        """The arms of each ``g`` index of a group (an arm, or the two arms of an arm pair)."""
+        if group == "inter":
+            return [tuple(int(x) for x in p) for p in self.cell.arm_pairs]
+        return [(a,) for a in range(self.n)]
+
+    def thresholds(self, group: str, d: np.ndarray, q: np.ndarray) -> np.ndarray | float:
+        """What each entry (knot, g, k) of a group must keep: the clearance, or near a start
+        or goal that is inside it, that end's own distance (see the module doc)."""
+        c = self.clearance
+        end_d = self._end_d[group]
+        if not self.relaxing or not end_d.size or not np.any(end_d < c):
+            return c
+        thr = np.full(d.shape, c)
+        arms = self._arms_of(group)
+        T1 = d.shape[0]
+        for e, order in ((0, range(T1)), (1, range(T1 - 1, -1, -1))):
+            near = np.max(np.abs(q - self._ends[e][None]), axis=-1) <= NEAR_END_RAD  # (T+1, N)
+            for g, k in zip(*np.nonzero(end_d[e] < c)):
+                allowed = max(float(end_d[e, g, k]) - END_TOLERANCE, 0.0)
+                for t in order:
+                    if not all(near[t, a] for a in arms[g]) or d[t, g, k] >= c:
+                        break
+                    thr[t, g, k] = min(thr[t, g, k], allowed)
+        return thr
+
+    def relaxed_notes(self, thresholds: dict[str, np.ndarray | float]) -> list[str]:
+        notes = []
+        dt = self.problem.dt
+        for group, thr in thresholds.items():
+            if np.isscalar(thr):
+                continue
+            for g, k in zip(*np.nonzero(np.any(thr < self.clearance, axis=0))):
+                knots = np.nonzero(thr[:, g, k] < self.clearance)[0]
+                lo = float(thr[:, g, k].min())
+                where = []
+                if knots[0] == 0:
+                    where.append(f"near the start (t <= {knots[knots < len(thr) // 2 + 1].max() * dt:.1f} s)"
+                                 if np.any(knots < len(thr) // 2 + 1) else "near the start")
+                if knots[-1] == len(thr) - 1:
+                    where.append(f"near the goal (t >= {knots[knots >= len(thr) // 2].min() * dt:.1f} s)")
+                notes.append(f"{self.cell.describe_entry(group, int(g), int(k))}: allowed down to "
+                             f"{lo * 1e3:.1f} mm (clearance {self.clearance * 1e3:g} mm) "
+                             + " and ".join(where))
+        return notes
+
+    def knots_clear(self, dist, q: np.ndarray) -> bool:
+        """Every pair keeps what it must at every knot (the solver's quick check)."""
+        if not self.relaxing:
+            return bool(dist.minimum() >= self.clearance)
+        for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
+            if pd.d.size and np.any(pd.d < self.thresholds(group, pd.d, q)):
+                return False
+        return True
 
     @staticmethod
     def _path_lengths(qd: np.ndarray, qdd: np.ndarray, dt: float) -> np.ndarray:
@@ -169,19 +245,23 @@ class CellValidator:
             ia, ib = cell.arm_pairs[:, 0], cell.arm_pairs[:, 1]
             ca, cb = cell.inter_caps[:, 0], cell.inter_caps[:, 1]
             groups.append(("inter", dist.inter.d, move[:, ia][:, :, ca] + move[:, ib][:, :, cb]))
+        thr = {name: self.thresholds(name, d, q) for name, d, _ in groups}
+        step_thr = {name: (t if np.isscalar(t) else np.minimum(t[:-1], t[1:])) for name, t in thr.items()}
         min_d = float(dist.minimum())
         hit: tuple[float, str, str] | None = None  # (time, description, group)
-        if min_d < self.clearance:
-            k = int(_per_config_minimum(dist).argmin())
-            group, g, kk, _ = cell.worst_entry(dist, k)
-            hit = (k * dt, cell.describe_worst(dist, k), group)
+        for name, d, _ in groups:  # the earliest knot where a pair is closer than it may be
+            if d.size:
+                bad = np.argwhere(d < thr[name])
+                if len(bad) and (hit is None or bad[0][0] * dt < hit[0]):
+                    t, g, kk = (int(x) for x in bad[0])
+                    hit = (t * dt, f"{cell.describe_entry(name, g, kk)} (distance {d[t, g, kk]:.3f} m)", name)
         # The (step, pair) entries not proven clear, and per step the largest motion among them.
         flagged = {}
         need = np.zeros(q.shape[0] - 1)
         for name, d, delta in groups:
             if d.size:
                 bound = 0.5 * (d[:-1] + d[1:] - delta)
-                entries = np.nonzero(bound < self.clearance)
+                entries = np.nonzero(bound < step_thr[name])
                 flagged[name] = entries
                 np.maximum.at(need, entries[0], delta[entries])
         steps = np.nonzero(need > 0)[0]
@@ -206,7 +286,9 @@ class CellValidator:
                 d = cell.distances_at(axes, name, rows, g_rows, k_rows)
                 samples += len(d)
                 min_d = min(min_d, float(d.min()))
-                bad = np.nonzero(d < self.clearance)[0]
+                st = step_thr[name]
+                need_here = st if np.isscalar(st) else st[t_idx[rows], g_rows, k_rows]
+                bad = np.nonzero(d < need_here)[0]
                 if len(bad):
                     e = bad[np.argmin(rows[bad])]  # earliest contact of this group
                     when = (t_idx[rows[e]] + frac[rows[e]]) * dt
@@ -222,4 +304,4 @@ class CellValidator:
             collision_free=collision_free, within_limits=within, at_goal=at_goal,
             at_rest=at_rest, min_distance=min_d, max_goal_error=goal_err,
             max_final_speed=final_speed, issues=issues, substep_samples=samples,
-            collision_group=group)
+            collision_group=group, relaxed=self.relaxed_notes(thr))

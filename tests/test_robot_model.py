@@ -182,43 +182,61 @@ def test_generator_dh_table_is_urs():
 
 # --- capsules and self-collision pairs -----------------------------------------------------
 
+def _capsule_file() -> list[dict]:
+    return tomllib.loads((REPO / "configs" / "robots" / "ur5e_capsules.toml").read_text())["capsules"]
+
+
 def test_capsules_parsed(arm):
     caps = arm.capsules
-    assert len(caps) == 8
+    table = _capsule_file()
+    assert len(caps) == len(table) >= 14  # several per link: housings, stubs, tubes
     names = [c.name for c in caps]
-    assert names == ["base", "shoulder", "upper_arm", "elbow", "forearm", "wrist_1", "wrist_2",
-                     "wrist_3"]
     assert len(set(names)) == len(names)
-    assert [c.joint for c in caps] == [0, 1, 2, 3, 3, 4, 5, 6]
-    assert [c.link for c in caps] == ["base_link", "shoulder_link", "upper_arm_link", "forearm_link",
-                                      "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"]
+    links = ["base_link", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
+             "wrist_2_link", "wrist_3_link"]
     for c in caps:
-        assert c.radius > 0 and c.length > 0
+        assert c.link in links and c.joint == links.index(c.link)
+        assert c.name.startswith(c.link.removesuffix("_link") + ".")
+        assert c.radius > 0 and c.length >= 0
         frame = c.local_frame
         np.testing.assert_allclose(frame[:3, :3].T @ frame[:3, :3], np.eye(3), atol=1e-12)
         assert np.linalg.det(frame[:3, :3]) == pytest.approx(1.0)
         # The capsule frame's z axis runs from p0 to p1 and its origin is the midpoint.
         np.testing.assert_allclose(frame[:3, 3] + frame[:3, 2] * c.length / 2, c.p1, atol=1e-12)
         np.testing.assert_allclose(frame[:3, 3] - frame[:3, 2] * c.length / 2, c.p0, atol=1e-12)
-    np.testing.assert_array_equal(arm.base_capsules, [0])
-    np.testing.assert_array_equal(arm.moving_capsules, np.arange(1, 8))
+    assert {c.link for c in caps} == set(links)  # every link has capsules
+    np.testing.assert_array_equal(arm.base_capsules, [i for i, c in enumerate(caps) if c.joint == 0])
+    np.testing.assert_array_equal(arm.moving_capsules, [i for i, c in enumerate(caps) if c.joint > 0])
 
 
-def test_capsules_match_generator_table(arm):
-    # The URDF stores centre + rpy + length; parsing must give back the generator's end points
-    # (up to the URDF's 6-digit rounding), with the right radius and link.
-    table = _load_generator().CAPSULES
+def test_capsules_match_the_fitted_file(arm):
+    # The URDF stores centre + rpy + length; parsing must give back the fitted end points (up to
+    # the URDF's rounding), with the right radius and link.
     by_name = {c.name: c for c in arm.capsules}
-    count = 0
-    for link, entries in table.items():
-        for name, p0, p1, radius in entries:
-            cap = by_name[name]
-            assert cap.link == link
-            assert cap.radius == pytest.approx(radius, abs=1e-9)
-            np.testing.assert_allclose(cap.p0, p0, atol=5e-6)
-            np.testing.assert_allclose(cap.p1, p1, atol=5e-6)
-            count += 1
-    assert count == len(arm.capsules)
+    for entry in _capsule_file():
+        cap = by_name[entry["name"]]
+        assert cap.link == entry["link"]
+        assert cap.radius == pytest.approx(entry["radius"], abs=1e-9)
+        # a zero-length capsule (a sphere) has no direction to keep: compare its centre
+        np.testing.assert_allclose((cap.p0 + cap.p1) / 2, (np.add(entry["p0"], entry["p1"])) / 2, atol=5e-6)
+        if cap.length > 1e-6:
+            np.testing.assert_allclose(cap.p0, entry["p0"], atol=5e-6)
+            np.testing.assert_allclose(cap.p1, entry["p1"], atol=5e-6)
+
+
+def test_urdf_visuals_are_the_cad_meshes():
+    root = ET.fromstring(DEFAULT_URDF.read_text())
+    files = [m.get("filename") for m in root.iter("mesh")]
+    assert len(files) >= 7
+    for f in files:
+        assert (DEFAULT_URDF.parent / f).is_file(), f
+    assert (DEFAULT_URDF.parent / "meshes" / "ur5e" / "LICENSE").is_file()
+    # every visual has a colour; collision elements are capsules only
+    for link in root.findall("link"):
+        for v in link.findall("visual"):
+            assert v.find("geometry/mesh") is not None and v.find("material/color") is not None
+        for c in link.findall("collision"):
+            assert c.find("geometry/capsule") is not None
 
 
 def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
@@ -227,9 +245,9 @@ def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
     pairs = {frozenset((names[i], names[j])) for i, j in arm.self_pairs}
     assert len(pairs) == len(arm.self_pairs)  # no duplicates
     assert all(i < j for i, j in arm.self_pairs)
-    disabled = {frozenset((e["a"], e["b"]))
-                for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]}
-    assert len(disabled) == 7
+    entries = tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]
+    disabled = {frozenset((e["a"], e["b"])) for e in entries}
+    assert all(e["reason"].split(":")[0] in ("always", "fixed", "never") for e in entries)
     for i, j in arm.self_pairs:
         assert abs(caps[i].joint - caps[j].joint) > 1, (names[i], names[j])
         assert frozenset((names[i], names[j])) not in disabled
@@ -239,15 +257,28 @@ def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
             key = frozenset((names[i], names[j]))
             excluded = abs(caps[i].joint - caps[j].joint) <= 1 or key in disabled
             assert (key in pairs) != excluded, (names[i], names[j])
-    expected = {("base", "forearm"), ("base", "wrist_1"), ("base", "wrist_2"), ("base", "wrist_3"),
-                ("shoulder", "forearm"), ("shoulder", "wrist_1"), ("shoulder", "wrist_2"),
-                ("shoulder", "wrist_3"), ("upper_arm", "wrist_1"), ("upper_arm", "wrist_2"),
-                ("upper_arm", "wrist_3"), ("forearm", "wrist_3")}
-    assert pairs == {frozenset(p) for p in expected}
+    # the pairs that collide in practice are checked
+    for a, b in (("forearm.forearm_tube", "wrist_3.flange"), ("base.base_body", "wrist_2.wrist_3_housing"),
+                 ("shoulder.pan_housing", "wrist_1.wrist_2_housing"),
+                 ("upper_arm.upper_arm_tube", "wrist_2.wrist_3_housing")):
+        assert frozenset((a, b)) in pairs, (a, b)
+
+
+def test_disabled_pairs_are_what_the_derivation_finds():
+    """The committed list is what tools/derive_disabled_pairs.py derives (fewer samples here:
+    the "never" and "fixed" verdicts hold on any subset of the committed evidence)."""
+    spec = importlib.util.spec_from_file_location("derive", REPO / "tools" / "derive_disabled_pairs.py")
+    derive = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(derive)
+    bare = load_arm_model(DEFAULT_URDF, None)
+    found, warnings = derive.derive(bare, 4000, 1)
+    committed = {frozenset((e["a"], e["b"])) for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]}
+    assert committed <= {frozenset((e["a"], e["b"])) for e in found}
+    assert not warnings
 
 
 def test_unknown_disabled_pair_is_rejected(tmp_path):
     bad = tmp_path / "collision.toml"
-    bad.write_text('[[disabled_pairs]]\na = "base"\nb = "no_such_capsule"\n')
+    bad.write_text('[[disabled_pairs]]\na = "base.base_body"\nb = "no_such_capsule"\n')
     with pytest.raises(ValueError, match="no_such_capsule"):
         load_arm_model(DEFAULT_URDF, bad)

@@ -47,11 +47,13 @@ Select = Callable[[Points], np.ndarray]
 @dataclass(frozen=True)
 class Region:
     """One capsule to fit: its name and the axis segment (p0, p1) it starts from; the link's
-    CAD points are shared out to the nearest such segment."""
+    CAD points are shared out to the nearest such segment, except those that ``below``
+    claims for it (points lower than that z, in the link frame) before the rest are shared."""
 
     name: str
     p0: tuple[float, float, float]
     p1: tuple[float, float, float]
+    below: float | None = None
 
 
 # Planner link frames (planner/robot.py): link k's z is joint k's axis. Housings: cylinders
@@ -60,8 +62,9 @@ class Region:
 # housing.
 REGIONS: dict[str, list[Region]] = {
     "base_link": [
-        Region("base_flange", (0, 0, 0.0), (0, 0, 0.02)),
-        Region("base_body", (0, 0, 0.03), (0, 0, 0.09)),
+        # the flange and the cone above it: one sphere follows the cone within a few mm
+        Region("base_flange", (0, 0, 0.0), (0, 0, 0.02), below=0.06),
+        Region("base_body", (0, 0, 0.075), (0, 0, 0.099)),
     ],
     "shoulder_link": [  # the pan housing, and the lift joint's stub out to its mating ring
         Region("pan_housing", (0, 0, 0.10), (0, 0, 0.21)),
@@ -235,11 +238,15 @@ def surface_points(mesh, n: int = 400_000, seed: int = 0) -> Points:
 
 
 def partition(points: Points, regions: list[Region]) -> list[Points]:
-    """Each point to the region whose axis segment is nearest."""
+    """Each point to the region that claims it (``Region.below``), else whose axis segment
+    is nearest."""
     D = np.stack([seg_dist(points, np.asarray(r.p0, float), np.asarray(r.p1, float))
                   for r in regions], axis=1)
-    nearest = D.argmin(axis=1)
-    return [points[nearest == k] for k in range(len(regions))]
+    owner = D.argmin(axis=1)
+    for k, r in enumerate(regions):
+        if r.below is not None:
+            owner[points[:, 2] < r.below] = k
+    return [points[owner == k] for k in range(len(regions))]
 
 
 def fit_link(points: Points, regions: list[Region], objective: "UnionObjective") -> list[Fitted]:

@@ -41,7 +41,7 @@ from planner.geometry import capsule_capsule  # noqa: E402
 from planner.kinematics import forward_kinematics, transform_points  # noqa: E402
 from planner.problem import ArmSpec, Problem  # noqa: E402
 from planner.robot import DEFAULT_COLLISION, DEFAULT_URDF, DOF, load_arm_model  # noqa: E402
-from planner.tools import resolve_tool  # noqa: E402
+from planner.tool import parse_tool  # noqa: E402
 
 NEAR = 0.10  # m: pairs whose meshes are closer than this are reported
 FREE = 0.02  # m: a state "with meshes >= 2 cm apart"
@@ -66,7 +66,7 @@ class Judge:
         per_arm = []
         for arm in arms:
             links = {link: meshes[link] for link in cad.UR5E_LINKS}
-            if any(c.link == "tool" for c in arm.capsules):
+            if arm.tool is not None:
                 links["tool"] = arm.tool.mesh()
             per_arm.append(links)
         self.mesh = cad.MeshCell(arms[0], np.array(self.base_T), per_arm)
@@ -134,7 +134,7 @@ def run(arms, bases, samples: int, seed: int, label: str) -> dict:
     rng = np.random.default_rng(seed)
     problem = Problem("gap", 0.1, 0.1, tuple(
         ArmSpec(f"a{k}", b, np.zeros(DOF), np.zeros(DOF), tool=arms[k].tool)
-        for k, b in enumerate(bases)), robot=arms[0].bare)
+        for k, b in enumerate(bases)), robot=arms[0].bare or arms[0])
     cell = CellCollision(problem)
     rows, states = [], []
     for _ in range(samples):
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = {"preset": preset}
         if state:
             spec["state"] = state
-        arm = arm.with_tool(resolve_tool(spec, "tool"))
+        arm = arm.with_tool(parse_tool(spec, "tool"))
     t0 = time.time()
     reports = [run([arm], [np.zeros(4)], args.samples, args.seed, f"{args.label}, one arm"),
                run([arm, arm], list(CELL_BASES), args.samples, args.seed + 1,

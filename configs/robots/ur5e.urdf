@@ -4,9 +4,9 @@
 <robot name="ur5e">
   <link name="base_link">
     <inertial>
-      <origin xyz="-0.0001875 0.00012749999999999995 0.0279175" rpy="0 0 0"/>
+      <origin xyz="-6.5e-05 4e-05 0.0440175" rpy="0 0 0"/>
       <mass value="4.0"/>
-      <inertia ixx="0.008132896741504572" ixy="0" ixz="0" iyy="0.008132896741504572" iyz="0" izz="0.011916592199999998"/>
+      <inertia ixx="0.008059754233333334" ixy="0" ixz="0" iyy="0.008059754233333334" iyz="0" izz="0.0120218018"/>
     </inertial>
     <visual name="base_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -19,12 +19,12 @@
       <material name="base_link_visual_1"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="base.base_flange">
-      <origin xyz="-0.000465 0.00027499999999999996 0.008805" rpy="0.0 0.015539557437278844 2.356194490192345"/>
-      <geometry><capsule radius="0.07699" length="0.0009101098834756157"/></geometry>
+      <origin xyz="-0.00013 8e-05 0.014975" rpy="0.0 0.0 0.0"/>
+      <geometry><capsule radius="0.07753" length="0.0008699999999999992"/></geometry>
     </collision>
     <collision name="base.base_body">
-      <origin xyz="9e-05 -2e-05 0.04703" rpy="0.0 0.005586534060644402 3.141592653589793"/>
-      <geometry><capsule radius="0.07719" length="0.0035800558654859"/></geometry>
+      <origin xyz="0.0 0.0 0.07306" rpy="0.0 0.0 0.0"/>
+      <geometry><capsule radius="0.0653" length="0.0"/></geometry>
     </collision>
   </link>
   <link name="shoulder_link">

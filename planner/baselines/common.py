@@ -31,16 +31,15 @@ from ..solver import PlannerOptions
 from ..validate import CellValidator
 from .timing import TimedPath
 
-DEFAULT_MARGIN = 0.02  # m: baselines keep this clearance (the validator demands 0.01)
+DEFAULT_MARGIN = 0.01  # m: baselines keep this much more than the problem's clearance (0.02 at 0.01)
 
 
 def make_validator(problem: Problem, cell: CellCollision | None = None,
                    options: PlannerOptions | None = None) -> CellValidator:
-    """The validator ILQ's plans go through, with the same settings (clearance, sub-steps,
-    goal and rest tolerances from ``PlannerOptions``)."""
+    """The validator ILQ's plans go through, with the same settings (the problem's clearance;
+    sub-steps, goal and rest tolerances from ``PlannerOptions``)."""
     o = options or PlannerOptions()
-    return CellValidator(problem, cell, clearance=o.validation_clearance,
-                         min_substeps=o.validation_substeps, goal_tolerance=o.goal_tolerance,
+    return CellValidator(problem, cell, min_substeps=o.validation_substeps, goal_tolerance=o.goal_tolerance,
                          rest_tolerance=o.rest_tolerance)
 
 

@@ -97,7 +97,7 @@ def solve_rrt(problem: Problem, algorithm: str = "rrtconnect", time_limit: float
     ou.setLogLevel(ou.LogLevel.LOG_ERROR)
     n = problem.n_arms
     dim = DOF * n
-    checker = MotionChecker(problem, margin=margin)
+    checker = MotionChecker(problem, margin=problem.clearance + margin)
     validator = make_validator(problem, checker.cell)
     start, goal = start_goal(problem)
     lim = problem.robot.limits
