@@ -1,4 +1,5 @@
-"""What an adapter node needs to know about a cell: arm names, base poses, start states, obstacles.
+"""What an adapter node needs to know about a cell: arm names, base poses, start states, tools
+and obstacles.
 
 Read from a cell file (``configs/cells/*.toml``, via ``planner.scenarios.load_cell``) and/or a
 problem file (``planner.problem``): the problem's arms must be arms of the cell with the same
@@ -18,6 +19,7 @@ import numpy as np
 
 from planner.problem import Obstacle, Problem, ProblemError, parse_problem, read_problem_file
 from planner.robot import DOF
+from planner.tool import Tool, ToolError, parse_tool
 
 from .protocol import ProtocolError, validate_name
 
@@ -29,6 +31,7 @@ class ArmSetup:
     name: str
     base: tuple[float, float, float, float]  # x, y, z (m), yaw (rad) of the UR base frame
     start: tuple[float, ...] = DEFAULT_START
+    tool: Tool | None = None  # what the flange carries
 
 
 @dataclass(frozen=True)
@@ -76,8 +79,8 @@ def obstacle_from_dict(raw: dict, where: str = "obstacle") -> Obstacle:
 
 
 def from_problem(problem: Problem, cell_name: str | None = None) -> CellSetup:
-    arms = tuple(ArmSetup(a.name, tuple(float(v) for v in a.base), tuple(float(v) for v in a.start))
-                 for a in problem.arms)
+    arms = tuple(ArmSetup(a.name, tuple(float(v) for v in a.base), tuple(float(v) for v in a.start),
+                          a.tool) for a in problem.arms)
     return CellSetup(validate_name(cell_name or problem.name, "cell"), arms, tuple(problem.obstacles))
 
 
@@ -106,8 +109,14 @@ def load_setup(cell_path: str | Path | None = None, problem_path: str | Path | N
             setup = CellSetup(name, setup.arms, setup.obstacles, dict(cell.extra))
         else:
             obstacles = tuple(obstacle_from_dict(o, f"obstacles[{i}]") for i, o in enumerate(cell.obstacles))
-            setup = CellSetup(name, tuple(ArmSetup(n, b) for n, b in cell_arms.items()), obstacles,
-                              dict(cell.extra))
+            arms_setup = []
+            for i, a in enumerate(cell.arms):
+                try:
+                    tool = parse_tool(a.tool, f"arms[{i}].tool") if a.tool is not None else None
+                except ToolError as exc:
+                    raise ValueError(f"{cell_path}: {exc}") from None
+                arms_setup.append(ArmSetup(a.name, cell_arms[a.name], tool=tool))
+            setup = CellSetup(name, tuple(arms_setup), obstacles, dict(cell.extra))
     else:
         setup = from_problem(problem)
     for a in setup.arms:

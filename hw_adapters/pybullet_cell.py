@@ -1,8 +1,10 @@
 """The arms of one cell in one PyBullet world (DIRECT: no GUI), one adapter view per arm.
 
-``PyBulletCell`` owns the world: the project's URDF (``configs/robots/ur5e.urdf``, capsule
-geometry) loaded once per arm at its base pose with a fixed base, a floor plane at z = 0 and the
-problem's obstacles (static boxes, spheres, cylinders). Joints are position controlled
+``PyBulletCell`` owns the world: the project's URDF (``configs/robots/ur5e.urdf``: the capsules
+the planner checks as collision geometry, UR's meshes as visuals) with the arm's tool, if any
+(``planner.urdf.arm_urdf``: the tool's capsules on a link fixed to the flange), loaded once per
+arm at its base pose with a fixed base, a floor plane at z = 0 and the problem's obstacles
+(static boxes, spheres, cylinders). Joints are position controlled
 (``POSITION_CONTROL`` with target positions and feed-forward velocities, the UR5e joint torque
 limits 150/150/150/28/28/28 N m as motor forces, joint velocity capped at pi rad/s; PyBullet's
 dimensionless motor gains positionGain 0.2 / velocityGain 1.0, which with the velocity
@@ -28,6 +30,7 @@ import contextlib
 import math
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +80,7 @@ with _quiet_stdout((1, 2)):  # "pybullet build time: ..." on stderr
 
 from planner.problem import Obstacle
 from planner.robot import DEFAULT_URDF, DOF, UR_JOINT_NAMES, ArmLimits, load_arm_model
+from planner.urdf import arm_urdf
 
 from .base import Adapter, AdapterConfig, Clock
 from .cellspec import DEFAULT_START, ArmSetup, CellSetup
@@ -211,13 +215,21 @@ class PyBulletCell:
         names = [a.name for a in arms]
         if len(set(names)) != len(names) or not names:
             raise ValueError(f"arm names must be unique and non-empty: {names}")
+        self.self_link_pairs: dict[int, tuple[tuple[int, int], ...]] = {}
         for a in arms:
             x, y, z, yaw = (float(v) for v in a.base)
-            with _quiet_stdout():  # "No inertial data for link flange"
-                body = p.loadURDF(str(urdf), [x, y, z], p.getQuaternionFromEuler([0.0, 0.0, yaw]),
-                                  useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
-                                  physicsClientId=c)
+            arm_model = load_arm_model(Path(urdf)).with_tool(a.tool)
+            with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+                f.write(arm_urdf(arm_model))
+            try:
+                with _quiet_stdout():  # "No inertial data for link flange"
+                    body = p.loadURDF(f.name, [x, y, z], p.getQuaternionFromEuler([0.0, 0.0, yaw]),
+                                      useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                      physicsClientId=c)
+            finally:
+                os.unlink(f.name)
             self._setup_arm_body(body)
+            self.self_link_pairs[body] = self._self_link_pairs(body, arm_model)
             view = PyBulletArm(self, a.name, body, self.limits, self.config, self.clock)
             self.arms[a.name] = view
             self._body_arm[body] = a.name
@@ -225,14 +237,16 @@ class PyBulletCell:
             self._reset_joints(body, start)
             view._set_rest(start)
             view.connect()
-        # link pairs of one arm checked for self-contact: those of the planner's capsule pairs
-        link_index = {name: idx for idx, name in self._link_names[next(iter(self._body_arm))].items()}
+
+    def _self_link_pairs(self, body: int, model) -> tuple[tuple[int, int], ...]:
+        """Link pairs of one arm checked for self-contact: those of the planner's capsule pairs."""
+        link_index = {name: idx for idx, name in self._link_names[body].items()}
         pairs = set()
         for i, j in model.self_pairs:
             la, lb = link_index[model.capsules[i].link], link_index[model.capsules[j].link]
             if la != lb:
                 pairs.add((min(la, lb), max(la, lb)))
-        self.self_link_pairs = tuple(sorted(pairs))
+        return tuple(sorted(pairs))
 
     def _setup_arm_body(self, body: int) -> None:
         c = self.client
@@ -241,7 +255,7 @@ class PyBulletCell:
         for j in range(n):
             info = p.getJointInfo(body, j, physicsClientId=c)
             names[j] = info[12].decode()
-            if j < DOF and info[1].decode() != UR_JOINT_NAMES[j]:
+            if j < DOF and info[1].decode() != UR_JOINT_NAMES[j]:  # the tool links come after
                 raise ValueError(f"URDF joint {j} is {info[1].decode()!r}, expected {UR_JOINT_NAMES[j]!r}")
         self._link_names[body] = names
         for j in range(n):
@@ -418,7 +432,7 @@ class PyBulletCell:
         c = self.client
         for body, arm in self._body_arm.items():
             names = self._link_names[body]
-            for la, lb in self.self_link_pairs:
+            for la, lb in self.self_link_pairs[body]:
                 pts = p.getClosestPoints(body, body, 0.0, linkIndexA=la, linkIndexB=lb, physicsClientId=c)
                 if not pts:
                     continue

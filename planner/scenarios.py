@@ -353,6 +353,7 @@ class CellArm:
     name: str
     base: tuple[float, float, float, float]
     model: str = "ur5e"
+    tool: Any = None  # the arm's tool as written in the cell file (planner/tool.py), or None
 
 
 @dataclass(frozen=True)
@@ -366,11 +367,15 @@ class Cell:
     def problem(self, starts, goals, name: str | None = None, dt: float = DEFAULT_DT,
                 horizon: float = DEFAULT_HORIZON) -> Problem:
         """A problem in this cell from per-arm start and goal configurations."""
-        return parse_problem({
-            "name": name or self.name, "dt": dt, "horizon": horizon,
-            "arms": [{"name": a.name, "base": list(a.base), "start": [float(v) for v in s],
-                      "goal": [float(v) for v in g]} for a, s, g in zip(self.arms, starts, goals)],
-            "obstacles": [dict(o) for o in self.obstacles]})
+        arms = []
+        for a, s, g in zip(self.arms, starts, goals):
+            arm = {"name": a.name, "base": list(a.base), "start": [float(v) for v in s],
+                   "goal": [float(v) for v in g]}
+            if a.tool is not None:
+                arm["tool"] = a.tool
+            arms.append(arm)
+        return parse_problem({"name": name or self.name, "dt": dt, "horizon": horizon,
+                              "arms": arms, "obstacles": [dict(o) for o in self.obstacles]})
 
 
 def parse_cell(data: dict[str, Any]) -> Cell:
@@ -399,7 +404,11 @@ def parse_cell(data: dict[str, Any]) -> Cell:
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                            and math.isfinite(v) for v in base)):
             raise ProblemError(f"{where}.base", "must be 4 finite numbers [x, y, z, yaw]")
-        arms.append(CellArm(str(raw["name"]), tuple(float(v) for v in base), model))
+        unknown = set(raw) - {"name", "base", "model", "tool"}
+        if unknown:
+            raise ProblemError(f"{where}.{sorted(unknown)[0]}",
+                               "unknown field (allowed: base, model, name, tool)")
+        arms.append(CellArm(str(raw["name"]), tuple(float(v) for v in base), model, raw.get("tool")))
     obstacles = data.get("obstacles", [])
     if not isinstance(obstacles, list):
         raise ProblemError("obstacles", "must be a list of [[obstacles]] tables")
@@ -407,7 +416,7 @@ def parse_cell(data: dict[str, Any]) -> Cell:
                 description=str(data.get("description", "")),
                 extra={k: v for k, v in data.items()
                        if k not in ("name", "description", "arms", "obstacles")})
-    # Names, bases and obstacles are checked by the problem parser on a dummy problem.
+    # Names, bases, tools and obstacles are checked by the problem parser on a dummy problem.
     zeros = [[0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0]] * len(arms)
     cell.problem(zeros, zeros)
     return cell

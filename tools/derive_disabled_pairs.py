@@ -9,8 +9,9 @@ checked (they touch at their joint). Of the rest, over ``--samples`` configurati
 uniformly over [-pi, pi] per joint (the geometry is 2 pi periodic in every joint):
 
 * "always": the two capsules overlap in every configuration and their distance does not
-  depend on the joints at all (it is fixed by the construction: housings packed around
-  intersecting axes); checking them would only block every motion;
+  change by more than ``FIXED`` whatever the joints (it is fixed by the construction: caps that
+  reach into the next link's housing, coaxial with the joint between them); checking them would
+  only block every motion;
 * "fixed": the distance is positive and does not change by more than ``FIXED`` (5 mm) whatever
   the joints (coaxial housings on either side of a joint, the base under the shoulder): the
   pair can never come closer, so checking it only costs time (and a pair fixed inside the
@@ -40,7 +41,6 @@ from planner.kinematics import forward_kinematics, transform_points  # noqa: E40
 from planner.robot import DEFAULT_COLLISION, DEFAULT_LIMITS, DEFAULT_URDF, DOF, load_arm_model  # noqa: E402
 
 NEVER = 0.08  # m
-CONSTANT = 1e-6  # m: an overlap that varies less than this over all samples is by construction
 FIXED = 0.005  # m: a positive distance that varies less than this cannot change
 
 
@@ -78,8 +78,8 @@ def derive(arm, samples: int, seed: int) -> tuple[list[dict], list[str]]:
     names = [c.name for c in arm.capsules]
     for (i, j), dmin, dmax in zip(pairs, lo, hi):
         a, b = names[i], names[j]
-        if dmax < 0 and dmax - dmin < CONSTANT:
-            disabled.append({"a": a, "b": b, "reason": f"always: overlap {-dmax * 1e3:.1f} mm whatever the joints"})
+        if dmax < 0 and dmax - dmin < FIXED:
+            disabled.append({"a": a, "b": b, "reason": f"always: overlap {-dmax * 1e3:.1f}-{-dmin * 1e3:.1f} mm whatever the joints"})
         elif dmax < 0:
             warnings.append(f"{a} - {b}: overlapping in every sample, distance {dmin:.3f}..{dmax:.3f} m "
                             "(not disabled: a collision the capsules cannot avoid)")
@@ -117,12 +117,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     arm = load_arm_model(DEFAULT_URDF, None, DEFAULT_LIMITS)
     if args.tool:
-        from planner.tool import PRESET_DIR, load_preset
+        from planner.tool import PRESET_DIR, _preset_data, load_preset
 
-        tool = load_preset(args.tool, disabled=False)
-        arm = load_arm_model().with_tool(tool)
-        disabled, warnings = derive(arm, args.samples, args.seed)
-        disabled = [e for e in disabled if e["a"].startswith("tool.") or e["b"].startswith("tool.")]
+        disabled, warnings, seen = [], [], set()
+        for state in _preset_data(args.tool)["states"]:  # every state's capsules
+            tool = load_preset(args.tool, state, disabled=False)
+            found, warn = derive(load_arm_model().with_tool(tool), args.samples, args.seed)
+            for e in found:
+                key = frozenset((e["a"], e["b"]))
+                if (e["a"].startswith("tool.") or e["b"].startswith("tool.")) and key not in seen:
+                    seen.add(key)
+                    disabled.append({**e, "reason": f"{e['reason']} ({state})"})
+            warnings += [f"{state}: {w}" for w in warn]
     else:
         disabled, warnings = derive(arm, args.samples, args.seed)
     for e in disabled:
