@@ -35,7 +35,7 @@ import traceback
 from pathlib import Path
 from typing import Callable, TextIO
 
-from .cli_common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK
+from .cli_common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK, non_negative_float
 from .cli_common import err as _err
 
 EXIT_UNSOLVED = 3
@@ -134,7 +134,14 @@ def planner_for(args):
     return plan, options
 
 
+def _add_clearance_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clearance", type=non_negative_float, default=None, metavar="M",
+                   help="how close (m) capsules may come: the cost, the validator and the "
+                        "start/goal check (default: the problem file's, else 0.01)")
+
+
 def _add_planner_arguments(p: argparse.ArgumentParser, variant: bool) -> None:
+    _add_clearance_argument(p)
     p.add_argument("--max-iterations", type=_positive_int, default=None,
                    help="iteration limit (default: the planner's, 200)")
     p.add_argument("--time-limit", type=_positive_float, default=None, metavar="SECONDS",
@@ -219,17 +226,29 @@ def _summary_line(name: str, plan, out: Path) -> str:
     return line
 
 
-def _plan_one(path: Path, out: Path, planner, record: tuple[Path | None, bool] | None = None) -> int:
+def load_problem_for_cli(path: Path, clearance: float | None):
+    """``load_problem`` with the command line's clearance; prints the start/goal warnings.
+    ProblemError propagates."""
+    from planner.problem import load_problem
+
+    problem = load_problem(path, clearance=clearance)
+    for warning in problem.warnings:
+        print(f"warning: {path}: {warning}", file=sys.stderr, flush=True)
+    return problem
+
+
+def _plan_one(path: Path, out: Path, planner, record: tuple[Path | None, bool] | None = None,
+              clearance: float | None = None) -> int:
     """Load, plan and save one problem with ``planner`` = (plan function, options) from
     ``planner_for``; returns its exit code (prints its summary line).
 
     ``record``: (log root, batch) to record the run (see ``ilqarm_exec.recording``): a folder
     ``<root>/<UTC time>-<name>/``, or ``<root>/<stem>/`` inside a batch folder; None: not recorded."""
-    from planner.problem import ProblemError, load_problem
+    from planner.problem import ProblemError
 
     run_planner, options = planner
     try:
-        problem = load_problem(path)
+        problem = load_problem_for_cli(path, clearance)
     except ProblemError as exc:
         _err(f"{path}: bad problem: {exc}")
         return EXIT_BAD_INPUT
@@ -292,7 +311,7 @@ def cmd_plan(args) -> int:
         if out.is_dir() or str(args.out).endswith(("/", os.sep)):
             out = out / f"{src.stem}.json"
         record = None if getattr(args, "no_record", False) else (getattr(args, "log_dir", None), False)
-        return _plan_one(src, out, planner, record)
+        return _plan_one(src, out, planner, record, args.clearance)
 
 
 def _plan_dir(src: Path, out_dir: Path, planner, args=None) -> int:
@@ -319,7 +338,8 @@ def _plan_dir(src: Path, out_dir: Path, planner, args=None) -> int:
             code = EXIT_BAD_INPUT
         else:
             seen[f.stem] = f
-            code = _plan_one(f, out_dir / f"{f.stem}.json", planner, record)
+            code = _plan_one(f, out_dir / f"{f.stem}.json", planner, record,
+                             getattr(args, "clearance", None))
         codes[code] = codes.get(code, 0) + 1
     n = len(files)
     print(f"{n} problem(s): {codes.get(EXIT_OK, 0)} solved, {codes.get(EXIT_UNSOLVED, 0)} not "
@@ -351,6 +371,7 @@ def add_scenarios(subparsers) -> None:
     p.add_argument("--out", "-o", type=Path, required=True,
                    help="output directory (for several scenarios: one sub-directory each)")
     _add_generator_arguments(p)
+    _add_clearance_argument(p)
     p.set_defaults(func=cmd_scenarios)
 
 
@@ -358,12 +379,19 @@ def _add_generator_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--line-collision", choices=("any", "inter"), default="any",
                    help="keep instances whose straight-line motion has any contact (default, the "
                         "paper's criterion) or an arm-arm contact ('inter')")
+    p.add_argument("--joint-range", choices=("paper", "full"), default="paper",
+                   help="draw starts and goals with every joint in [-pi, pi] and shoulder_lift in "
+                        "[-pi, 0] (paper, default) or over every joint's whole range (full)")
 
 
 def _generator_settings(args):
     from planner.scenarios import GeneratorSettings
 
-    return GeneratorSettings(line_collision=args.line_collision)
+    clearance = getattr(args, "clearance", None)
+    extra = {}
+    if clearance is not None:  # the instances' clearance; starts and goals keep 1 cm more
+        extra = {"problem_clearance": clearance, "clearance": max(0.02, clearance + 0.01)}
+    return GeneratorSettings(line_collision=args.line_collision, joint_range=args.joint_range, **extra)
 
 
 def cmd_scenarios(args) -> int:

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from .cli_common import EXIT_BAD_INPUT, EXIT_OK
+from .cli_common import EXIT_BAD_INPUT, EXIT_OK, non_negative_float
 from .cli_common import err as _err
 
 EXIT_UNSOLVED, EXIT_REJECTED, EXIT_ABORTED = 3, 4, 5
@@ -245,6 +245,9 @@ def add_run(subparsers) -> None:
     p.add_argument("--planner", choices=("strategy", "ilq"), default="strategy",
                    help="strategy (default): the ILQ game, then a game warm-started from an "
                         "RRT-Connect path, then that path; ilq: the ILQ game alone")
+    p.add_argument("--clearance", type=non_negative_float, default=None, metavar="M",
+                   help="how close (m) capsules may come: the cost, the validator and the "
+                        "start/goal check (default: the problem file's, else 0.01)")
     _add_recording_arguments(p, out=False)
     _add_executor_arguments(p)
     p.set_defaults(func=cmd_run)
@@ -252,15 +255,15 @@ def add_run(subparsers) -> None:
 
 def cmd_run(args) -> int:
     from hw_adapters import zenoh_session
-    from planner.problem import ProblemError, load_problem
+    from planner.problem import ProblemError
     from planner.scenarios import load_cell
-    from .cli import planner_for
+    from .cli import load_problem_for_cli, planner_for
     from .motion import DEFAULT_CELL, DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell
     from .recording import new_run_dir
 
     problem_path = args.problem or DEFAULT_PROBLEM
     try:
-        problem = load_problem(problem_path)
+        problem = load_problem_for_cli(problem_path, args.clearance)
     except ProblemError as exc:
         _err(f"{problem_path}: bad problem: {exc}")
         return EXIT_BAD_INPUT

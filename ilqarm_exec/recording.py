@@ -117,6 +117,7 @@ class Scene:
     urdf_path: str = ""
     joint_placements: np.ndarray | None = None  # (6, 4, 4)
     flange_placement: np.ndarray | None = None  # (4, 4)
+    urdf_texts: tuple[str, ...] = ()  # per arm, with its tool (planner.urdf.arm_urdf); () bare
 
 
 def link_names(urdf_path: str | Path) -> tuple[str, ...]:

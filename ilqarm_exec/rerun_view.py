@@ -3,8 +3,9 @@
 Entity layout (``/`` is the world, z up, metres):
 
 - ``/world/floor``, ``/world/obstacles/<i>``: static scene (boxes, ellipsoids, cylinders).
-- ``/<arm>/ur5e/...``: each arm's URDF (``configs/robots/ur5e.urdf``, capsule visuals) loaded with
-  ``rerun.urdf.UrdfTree`` under frame prefix ``<arm>/``; ``/<arm>/base_pose`` places
+- ``/<arm>/ur5e/...``: each arm's URDF (``configs/robots/ur5e.urdf``: UR's CAD meshes, plus the
+  arm's tool, ``planner.urdf.arm_urdf``; the collision capsules hidden by the blueprint) loaded
+  with ``rerun.urdf.UrdfTree`` under frame prefix ``<arm>/``; ``/<arm>/base_pose`` places
   ``<arm>/base_link`` in ``tf#/world``; ``/<arm>/joint_transforms/<joint>`` moves the joints
   (Transform3D between the named frames ``<arm>/<parent link>`` -> ``<arm>/<child link>``): the
   start pose on ``iteration``, the planned knots on ``plan_time``, the measured states on
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -63,7 +65,26 @@ def scene_from_run(data: RunData) -> Scene | None:
             d["length"] = float(o.length)
         obstacles.append(d)
     urdf = p.urdf_path if p.urdf_path and Path(p.urdf_path).exists() else str(_default_urdf())
-    return Scene(tuple(p.arm_names), np.array(p.bases, float).reshape(n, 4), tuple(obstacles), urdf)
+    return Scene(tuple(p.arm_names), np.array(p.bases, float).reshape(n, 4), tuple(obstacles), urdf,
+                 urdf_texts=_arm_urdfs(p.problem_toml, urdf, n))
+
+
+def _arm_urdfs(problem_toml: str, urdf: str, n: int) -> tuple[str, ...]:
+    """Each arm's URDF text (with its tool) from the recorded problem; () if it cannot be
+    rebuilt (an older recording, a preset that is gone): the bare arm is drawn then."""
+    import tomllib
+
+    from planner.problem import ProblemError, parse_problem
+    from planner.robot import load_arm_model
+    from planner.urdf import arm_urdf
+
+    try:
+        problem = parse_problem(tomllib.loads(problem_toml), robot=load_arm_model(Path(urdf)))
+    except (ProblemError, ValueError, OSError):
+        return ()
+    if problem.n_arms != n:
+        return ()
+    return tuple(arm_urdf(m) for m in problem.arm_models)
 
 
 def _rz(yaw: float) -> list[list[float]]:
@@ -103,20 +124,29 @@ class _Arms:
     def __init__(self, rec, scene: Scene):
         from rerun.urdf import UrdfTree
 
-        import rerun as rr
-
         self.rec, self.scene = rec, scene
         self.trees = {}
-        for a, arm in enumerate(scene.arm_names):
-            tree = UrdfTree.from_file_path(scene.urdf_path, entity_path_prefix=arm,
-                                           frame_prefix=f"{arm}/")
-            tree.log_urdf_to_recording(rec)
-            root = f"{arm}/{tree.root_link().name}"
-            x, y, z, yaw = (float(v) for v in scene.bases[a])
-            rec.log(f"{arm}/base_pose", rr.Transform3D(translation=[x, y, z], mat3x3=_rz(yaw),
-                                                       parent_frame="tf#/world", child_frame=root),
-                    static=True)
-            self.trees[arm] = tree
+        with tempfile.TemporaryDirectory() as tmp:
+            for a, arm in enumerate(scene.arm_names):
+                path = scene.urdf_path
+                if scene.urdf_texts:  # the arm with its tool
+                    path = str(Path(tmp) / f"{arm}.urdf")
+                    Path(path).write_text(scene.urdf_texts[a])
+                tree = UrdfTree.from_file_path(path, entity_path_prefix=arm, frame_prefix=f"{arm}/")
+                tree.log_urdf_to_recording(rec)
+                self._place(rec, arm, tree, scene.bases[a])
+                self.trees[arm] = tree
+
+    @staticmethod
+    def _place(rec, arm: str, tree, base) -> None:
+        """The arm's root link at its base pose in the world frame."""
+        import rerun as rr
+
+        root = f"{arm}/{tree.root_link().name}"
+        x, y, z, yaw = (float(v) for v in base)
+        rec.log(f"{arm}/base_pose", rr.Transform3D(translation=[x, y, z], mat3x3=_rz(yaw),
+                                                   parent_frame="tf#/world", child_frame=root),
+                static=True)
 
     def send(self, arm: str, timeline_columns: list, q: np.ndarray) -> None:
         """Joint transforms for q (rows, 6) at the given index columns."""

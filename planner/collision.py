@@ -25,9 +25,9 @@ import numpy as np
 from numba import njit
 
 from .geometry import capsule_capsule, capsule_pairs
-from .kinematics import Frames, forward_kinematics, point_rates, transform_points
+from .kinematics import Frames, axis_reach_bounds, forward_kinematics, point_rates, transform_points
 from .problem import Obstacle, Problem, ProblemError
-from .robot import DOF, ArmModel, base_transform
+from .robot import DOF, base_transform
 
 
 @dataclass
@@ -218,6 +218,43 @@ class CellCollision:
         self._n_inter = len(self.arm_pairs) * len(self.inter_caps)
         self._tile_bound = self.bound_radius.ravel()
         self._tile_radius = self.radius.ravel()
+        self._build_link_groups()
+
+    def _build_link_groups(self) -> None:
+        """The broad phase's first level: every capsule's link (arm, joint; a tool is part of
+        wrist 3), each link's bounding sphere about the mean of its capsules' midpoints, and
+        every pair's link pair."""
+        n, C = self.n_arms, self.radius.shape[1]
+        link = np.where(self.valid, np.arange(n)[:, None] * (DOF + 1) + self.joint[None, :], -1)
+        self._cap_link = link.ravel().astype(np.int64)
+        L = n * (DOF + 1)
+        mids = ((self.p0 + self.p1) / 2).reshape(-1, 3)
+        radius = np.zeros(L)
+        for ln in range(L):
+            members = np.nonzero(self._cap_link == ln)[0]
+            if len(members):
+                centre = mids[members].mean(axis=0)  # in the link frame: all members share it
+                radius[ln] = float(np.max(np.linalg.norm(mids[members] - centre, axis=1)
+                                          + self._tile_bound[members]))
+        self._link_radius = radius
+        la = self._cap_link[self._cap_a]
+        lb = np.where(self._cap_b < n * C, self._cap_link[np.minimum(self._cap_b, n * C - 1)],
+                      -1 - (self._cap_b - n * C))
+        la = np.where(self._skip, 0, la)  # skipped rows never look at their group
+        lb = np.where(self._skip, 0, lb)
+        keys, row_group = np.unique(np.stack([la, lb], axis=1), axis=0, return_inverse=True)
+        self._group_a = np.ascontiguousarray(keys[:, 0], dtype=np.int64)
+        self._group_b = np.ascontiguousarray(keys[:, 1], dtype=np.int64)
+        self._row_group = np.ascontiguousarray(row_group.ravel(), dtype=np.int64)
+
+    def reach_bounds(self) -> np.ndarray:
+        """R (C, 6): ``kinematics.axis_reach_bounds`` per capsule slot, the largest over the
+        arms that fill it (the bound holds for every arm)."""
+        R = np.zeros((self.radius.shape[1], DOF))
+        for m in self.arm_models:
+            r = axis_reach_bounds(m)
+            R[:len(r)] = np.maximum(R[:len(r)], r)
+        return R
 
     def self_pair_motion(self, n_joints: int = DOF) -> tuple[np.ndarray, np.ndarray]:
         """For each self pair: its capsule on the later link (K,) and which of the first
@@ -270,7 +307,8 @@ class CellCollision:
             flat(geo.w0), flat(geo.w1), flat(geo.mid), self._tile_bound, self._tile_radius,
             self.static_p0, self.static_p1, self.static_mid, self.static_bound, self.static_r,
             self._cap_a, self._cap_b, self._skip, float(geo.exact_below), float(geo.threshold),
-            d, act_m, act_k, pa, pb, nrm)
+            d, act_m, act_k, pa, pb, nrm, self._cap_link, self._link_radius, self._group_a,
+            self._group_b, self._row_group)
         ns, ni = self._n_self, self._n_inter
         ks, ki = len(self.self_pairs), len(self.inter_caps)
         cm, n_static = len(self.moving), len(self.static_r)

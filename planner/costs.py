@@ -108,8 +108,10 @@ class GameCost:
 
     @staticmethod
     def default_substeps(problem: Problem, weights: CostWeights) -> int:
-        """Collision samples per step: enough that a capsule moving a typical 0.1 m per step
-        cannot skip over the thinnest thing in the cell (capsules, obstacles) between samples."""
+        """Collision samples per step: enough that two things moving a typical 0.1 m per step
+        relative to each other cannot pass through each other between samples -- the thinnest
+        two in the cell (capsules, obstacles) together. (The solver samples finer when a contact
+        falls between samples; the validator checks the continuous motion.)"""
         if weights.collision_substeps is not None:
             return max(1, int(weights.collision_substeps))
         sizes = [2 * c.radius for m in problem.arm_models for c in m.capsules if c.radius > 0]
@@ -120,7 +122,8 @@ class GameCost:
                 sizes.append(2 * float(o.radius))
             else:
                 sizes.append(min(2 * float(o.radius), float(o.length)))
-        return int(np.clip(np.ceil(0.1 / min(sizes)), 1, 4))
+        thinnest = sorted(sizes)[:2]
+        return int(np.clip(np.ceil(0.1 / sum(thinnest) * (2 / len(thinnest))), 1, 4))
 
     def evaluate(self, X: np.ndarray, U: np.ndarray, derivatives: bool = True) -> CostEvaluation:
         w, dt, N = self.w, self.dt, self.n

@@ -124,24 +124,64 @@ def capsule_capsule(p1: np.ndarray, q1: np.ndarray, r1: np.ndarray, p2: np.ndarr
 
 @njit(cache=True)
 def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, skip,
-                  exact_below: float, threshold: float, d, act_m, act_k, pa, pb, normal) -> int:
-    """Distances of a table of capsule pairs at M configurations, behind a broad phase.
+                  exact_below: float, threshold: float, d, act_m, act_k, pa, pb, normal,
+                  cap_link, link_radius, group_a, group_b, row_group) -> int:
+    """Distances of a table of capsule pairs at M configurations, behind a two-level broad phase.
 
     w0, w1, mid (M, E, 3): axis ends and midpoints of the E moving capsules at every
     configuration; bound, rad (E,): bounding-sphere and capsule radii; s0, s1, smid, sbound,
     srad: the same for S static capsules (no configuration axis). Pair k is capsule ia[k]
     against capsule ib[k] (ib >= E: static capsule ib - E); skip[k] marks pairs that do not
-    exist (distance +inf). Where the bounding spheres are at least ``exact_below`` apart, d
-    holds that gap (a lower bound). Entries closer than ``threshold`` are listed in act_m /
-    act_k with witness points pa, pb and the normal from a to b. Outputs are preallocated
-    (d: (M, K); the lists: M*K rows); returns the number of listed entries.
+    exist (distance +inf).
+
+    Broad phase: capsules are grouped into links (``cap_link`` (E,): the link of each capsule,
+    -1 for an empty slot; ``link_radius`` (L,): the radius around the mean of its capsules'
+    midpoints that holds them all). Every pair belongs to link pair ``row_group[k]``, which is
+    link ``group_a[g]`` against link ``group_b[g]`` (< 0: static capsule -1 - group_b[g]). Where
+    two links' spheres are at least ``exact_below`` apart, every pair of theirs gets that gap
+    (a lower bound); else where the two capsules' spheres are, their gap; else the exact
+    distance. Entries closer than ``threshold`` are listed in act_m / act_k with witness points
+    pa, pb and the normal from a to b. Outputs are preallocated (d: (M, K); the lists: M*K
+    rows); returns the number of listed entries.
     """
     M, E, K = w0.shape[0], w0.shape[1], ia.shape[0]
+    L, G = link_radius.shape[0], group_a.shape[0]
+    centre = np.zeros((L, 3))
+    count = np.zeros(L)
+    for e in range(E):
+        if cap_link[e] >= 0:
+            count[cap_link[e]] += 1.0
+    group_gap = np.empty(G)
     n = 0
     for m in range(M):
+        centre[:] = 0.0
+        for e in range(E):
+            link = cap_link[e]
+            if link >= 0:
+                centre[link, 0] += mid[m, e, 0]
+                centre[link, 1] += mid[m, e, 1]
+                centre[link, 2] += mid[m, e, 2]
+        for link in range(L):
+            if count[link] > 0:
+                centre[link, 0] /= count[link]
+                centre[link, 1] /= count[link]
+                centre[link, 2] /= count[link]
+        for g in range(G):
+            a, b = group_a[g], group_b[g]
+            if b >= 0:
+                dx, dy, dz = centre[a, 0] - centre[b, 0], centre[a, 1] - centre[b, 1], centre[a, 2] - centre[b, 2]
+                group_gap[g] = np.sqrt(dx * dx + dy * dy + dz * dz) - link_radius[a] - link_radius[b]
+            else:
+                j = -1 - b
+                dx, dy, dz = centre[a, 0] - smid[j, 0], centre[a, 1] - smid[j, 1], centre[a, 2] - smid[j, 2]
+                group_gap[g] = np.sqrt(dx * dx + dy * dy + dz * dz) - link_radius[a] - sbound[j]
         for k in range(K):
             if skip[k]:
                 d[m, k] = np.inf
+                continue
+            coarse = group_gap[row_group[k]]
+            if coarse >= exact_below:
+                d[m, k] = coarse
                 continue
             a, b = ia[k], ib[k]
             # Broad phase on scalars (no array views: they cost more than the test itself).

@@ -26,7 +26,7 @@ from .tool import Tool, ToolError, parse_tool, tool_to_dict
 
 DEFAULT_DT = 0.1
 DEFAULT_HORIZON = 5.0
-DEFAULT_CLEARANCE = 0.01  # m
+DEFAULT_CLEARANCE = 0.01  # m (planner.robot.DEFAULT_CLEARANCE)
 MAX_CLEARANCE = 0.2  # m
 MAX_STEPS = 2000
 MAX_ARMS = 8
@@ -95,8 +95,9 @@ class Problem:
 
     @cached_property
     def arm_models(self) -> tuple[ArmModel, ...]:
-        """Each arm's model: the robot with that arm's tool."""
-        bare = self.robot.bare or self.robot
+        """Each arm's model: the robot with that arm's tool, checking the pairs this problem's
+        clearance needs."""
+        bare = (self.robot.bare or self.robot).for_clearance(self.clearance)
         return tuple(bare.with_tool(a.tool) for a in self.arms)
 
     @property

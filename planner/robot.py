@@ -40,6 +40,8 @@ UR_JOINT_NAMES = (
     "wrist_3_joint",
 )
 DOF = 6
+DEFAULT_CLEARANCE = 0.01  # m: how close capsules may come unless a problem says otherwise
+APART_SPARE = 0.005  # m: a pair never closer than clearance + this is not checked
 TOOL_LINK = "tool"  # the link name of a tool's capsules (fixed to wrist 3, joint 6)
 
 
@@ -116,6 +118,10 @@ class ArmModel:
     self_pairs: np.ndarray  # (K, 2) capsule indices checked for self-collision
     limits: ArmLimits
     disabled: frozenset[frozenset[str]] = frozenset()  # capsule-name pairs never checked
+    # capsule-name pairs and the least distance they can have: checked only when the clearance
+    # is within APART_SPARE of it
+    apart: dict[frozenset[str], float] = dataclasses.field(default_factory=dict)
+    clearance: float = DEFAULT_CLEARANCE  # the clearance ``self_pairs`` are chosen for
     tool: "Tool | None" = None
     bare: "ArmModel | None" = None  # the arm without its tool (None: this is it)
 
@@ -127,11 +133,18 @@ class ArmModel:
             return a.joint == b.joint
         return abs(a.joint - b.joint) <= 1
 
+    def for_clearance(self, clearance: float) -> "ArmModel":
+        """This model with the self pairs a problem at ``clearance`` must check."""
+        if clearance == self.clearance:
+            return self
+        return dataclasses.replace(self, clearance=clearance, self_pairs=_self_pairs(
+            self.capsules, self.disabled, self.apart, clearance))
+
     def with_tool(self, tool: "Tool | None") -> "ArmModel":
         """This arm carrying ``tool`` on its flange (the tool's capsules join wrist 3's)."""
         bare = self.bare or self
         if tool is None:
-            return bare
+            return bare.for_clearance(self.clearance)
         flange = bare.flange_placement
         extra = tuple(CapsuleSpec(name=c.name, link=TOOL_LINK, joint=DOF,
                                   p0=flange[:3, :3] @ c.p0 + flange[:3, 3],
@@ -142,8 +155,10 @@ class ArmModel:
         if len(set(names)) != len(names):
             raise ValueError(f"tool {tool.name}: capsule names clash with the arm's")
         disabled = bare.disabled | frozenset(frozenset(p) for p in tool.disabled)
-        return dataclasses.replace(bare, capsules=capsules, self_pairs=_self_pairs(capsules, disabled),
-                                   disabled=disabled, tool=tool, bare=bare)
+        apart = {**bare.apart, **{frozenset((a, b)): d for a, b, d in tool.apart}}
+        return dataclasses.replace(bare, capsules=capsules, disabled=disabled, apart=apart,
+                                   self_pairs=_self_pairs(capsules, disabled, apart, self.clearance),
+                                   tool=tool, bare=bare)
 
     @property
     def base_capsules(self) -> np.ndarray:
@@ -213,29 +228,45 @@ def load_arm_model(urdf: Path = DEFAULT_URDF, collision: Path | None = DEFAULT_C
     capsules = parse_capsules(text, link_to_joint)
     if not capsules:
         raise ValueError(f"{urdf}: no capsule collision geometry")
-    disabled = _read_disabled(collision, {c.name for c in capsules}) if collision is not None else frozenset()
+    disabled, apart = (read_pair_lists(collision, {c.name for c in capsules}) if collision is not None
+                       else (frozenset(), {}))
     return ArmModel(
         name=model.name or "ur5e", urdf_path=Path(urdf), joint_names=names, pin_model=model,
         joint_placements=placements, flange_placement=flange, capsules=capsules,
-        self_pairs=_self_pairs(capsules, disabled), limits=ArmLimits.from_toml(limits),
-        disabled=disabled)
+        self_pairs=_self_pairs(capsules, disabled, apart, DEFAULT_CLEARANCE),
+        limits=ArmLimits.from_toml(limits), disabled=disabled, apart=apart)
 
 
-def _read_disabled(path: Path, names: set[str]) -> frozenset[frozenset[str]]:
-    out = set()
-    for entry in tomllib.loads(Path(path).read_text()).get("disabled_pairs", []):
-        a, b = entry["a"], entry["b"]
-        if a not in names or b not in names:
-            raise ValueError(f"{path}: unknown capsule in disabled pair {a!r}-{b!r}")
-        out.add(frozenset((a, b)))
-    return frozenset(out)
+def read_pair_lists(path: Path, names: set[str] | None = None
+                    ) -> tuple[frozenset[frozenset[str]], dict[frozenset[str], float]]:
+    """The disabled pairs and the apart pairs (with their least distance) of a pair file."""
+    data = tomllib.loads(Path(path).read_text())
+    disabled, apart = set(), {}
+    for key in ("disabled_pairs", "apart_pairs"):
+        for entry in data.get(key, []):
+            a, b = entry["a"], entry["b"]
+            if names is not None and (a not in names or b not in names):
+                raise ValueError(f"{path}: unknown capsule in {key} entry {a!r}-{b!r}")
+            if key == "disabled_pairs":
+                disabled.add(frozenset((a, b)))
+            else:
+                apart[frozenset((a, b))] = float(entry["min"])
+    return frozenset(disabled), apart
 
 
-def _self_pairs(capsules: tuple[CapsuleSpec, ...], disabled: frozenset[frozenset[str]]) -> np.ndarray:
-    """Index pairs of the capsules checked against each other: not adjacent, not disabled."""
-    pairs = [(i, j) for i in range(len(capsules)) for j in range(i + 1, len(capsules))
-             if not ArmModel.adjacent(capsules[i], capsules[j])
-             and frozenset((capsules[i].name, capsules[j].name)) not in disabled]
+def _self_pairs(capsules: tuple[CapsuleSpec, ...], disabled: frozenset[frozenset[str]],
+                apart: dict[frozenset[str], float], clearance: float) -> np.ndarray:
+    """Index pairs of the capsules checked against each other: not adjacent, not disabled, and
+    not a pair that can never come within the clearance (with APART_SPARE to spare)."""
+    pairs = []
+    for i in range(len(capsules)):
+        for j in range(i + 1, len(capsules)):
+            key = frozenset((capsules[i].name, capsules[j].name))
+            if ArmModel.adjacent(capsules[i], capsules[j]) or key in disabled:
+                continue
+            if apart.get(key, -np.inf) >= clearance + APART_SPARE:
+                continue
+            pairs.append((i, j))
     return np.array(pairs, dtype=int).reshape(-1, 2)
 
 

@@ -13,8 +13,9 @@ Scenarios (paper Section IV-A, plus the real two-arm cell of Section IV-C):
 
 An instance's start and goal are random configurations (every joint uniform in [-pi, pi],
 except shoulder_lift uniform in [-pi, 0]: the upper arm above the horizontal; below it the
-floor makes most instances infeasible) with a clearance of more than ``clearance`` (0.02 m)
-from everything, kept only where moving every arm straight to its goal (linear joint
+floor makes most instances infeasible; with ``joint_range="full"``, every joint uniform over
+its whole range, +-2 pi and the elbow +-pi) with a clearance of more than ``clearance``
+(0.02 m) from everything, kept only where moving every arm straight to its goal (linear joint
 interpolation, all arms together, checked at ``line_samples`` >= 50 points) collides -- the
 paper's "collisions would occur if each agent moved directly toward its target". Any contact
 counts (self, arm-arm, floor, obstacles); note that in ``ring2`` (bases 1.2 m apart) most such
@@ -52,13 +53,14 @@ import numpy as np
 
 from .collision import CellCollision
 from .problem import DEFAULT_DT, DEFAULT_HORIZON, Problem, ProblemError, parse_problem
-from .robot import DOF
+from .robot import DOF, load_arm_model
 
 RING_RADIUS = 0.6  # m
 CELL_BASES = ((-0.4, 0.0, 0.0, 0.0), (0.4, 0.0, 0.0, math.pi))
 SHOULDER_LIFT = 1  # joint index of shoulder_lift_joint
 ALL_GROUPS = ("self_", "inter", "env")  # CellDistances fields
 LINE_COLLISION_GROUPS = {"any": ALL_GROUPS, "inter": ("inter",)}
+JOINT_RANGES = ("paper", "full")
 
 
 def ring_bases(n_arms: int, radius: float = RING_RADIUS) -> tuple[tuple[float, ...], ...]:
@@ -128,12 +130,20 @@ class GeneratorSettings:
     # Which contact on the straight line makes an instance: "any" (self, arm-arm, floor,
     # obstacles, other arms' bases: the paper's criterion) or "inter" (two arms' moving links).
     line_collision: str = "any"
+    # Where starts and goals are drawn: "paper" (every joint in [-pi, pi], shoulder_lift in
+    # [-pi, 0]) or "full" (every joint over its whole range)
+    joint_range: str = "paper"
+    problem_clearance: float = 0.01  # m: the instances' clearance (Problem.clearance)
 
     def __post_init__(self):
         if self.line_samples < 50:
             raise ValueError("line_samples must be at least 50")
         if self.line_collision not in LINE_COLLISION_GROUPS:
             raise ValueError(f"line_collision must be one of {', '.join(LINE_COLLISION_GROUPS)}")
+        if self.joint_range not in JOINT_RANGES:
+            raise ValueError(f"joint_range must be one of {', '.join(JOINT_RANGES)}")
+        if self.clearance < self.problem_clearance:
+            raise ValueError("the start/goal clearance must be at least the problems' clearance")
 
 
 class GenerationError(RuntimeError):
@@ -146,8 +156,13 @@ def _rng(seed: int, scenario: str, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(scenario.encode()), int(index)])
 
 
-def draw_configurations(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Random configurations of shape (*shape, 6): joints uniform in [-pi, pi], shoulder_lift in [-pi, 0]."""
+def draw_configurations(rng: np.random.Generator, shape: tuple[int, ...],
+                        joint_range: str = "paper") -> np.ndarray:
+    """Random configurations of shape (*shape, 6): "paper": joints uniform in [-pi, pi],
+    shoulder_lift in [-pi, 0]; "full": every joint uniform over its limits."""
+    if joint_range == "full":
+        lim = load_arm_model().limits
+        return rng.uniform(lim.position_lower, lim.position_upper, size=(*shape, DOF))
     q = rng.uniform(-math.pi, math.pi, size=(*shape, DOF))
     q[..., SHOULDER_LIFT] = rng.uniform(-math.pi, 0.0, size=shape)
     return q
@@ -203,6 +218,7 @@ def draw_obstacles(rng: np.random.Generator, bases: np.ndarray,
 def _problem_dict(name: str, bases, starts, goals, obstacles, settings: GeneratorSettings) -> dict:
     return {
         "name": name, "dt": settings.dt, "horizon": settings.horizon,
+        "clearance": settings.problem_clearance,
         "arms": [{"name": f"a{i}", "base": [float(v) for v in b],
                   "start": [float(v) for v in s], "goal": [float(v) for v in g]}
                  for i, (b, s, g) in enumerate(zip(bases, starts, goals))],
@@ -287,7 +303,7 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
         template = parse_problem(_problem_dict(name, bases, zeros, zeros, obstacles, st))
         cell = CellCollision(template)
         for _ in range(st.max_batches):
-            q = draw_configurations(rng, (2 * st.batch, n))
+            q = draw_configurations(rng, (2 * st.batch, n), st.joint_range)
             ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
             valid = q[ok]
             pairs = len(valid) // 2

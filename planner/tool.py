@@ -60,6 +60,7 @@ class Tool:
     preset: str | None = None
     state: str | None = None
     disabled: tuple[tuple[str, str], ...] = ()
+    apart: tuple[tuple[str, str, float], ...] = ()  # pairs never closer than that (m)
     visual: tuple[tuple[Path, tuple[float, float, float, float]], ...] = ()  # preset meshes
     excess: float = 0.0  # m: how far the capsules stick out of the primitives (custom tools)
 
@@ -166,10 +167,14 @@ def load_preset(name: str, state: str | None = None, tcp: np.ndarray | None = No
                              radius=float(c["radius"]))
                  for c in data["capsules"] if c["state"] == state)
     pairs: tuple[tuple[str, str], ...] = ()
+    apart: tuple[tuple[str, str, float], ...] = ()
     dis_path = PRESET_DIR / f"{name}_disabled.toml"
     if disabled and dis_path.is_file():
         names = {c.name for c in caps}
-        pairs = tuple((e["a"], e["b"]) for e in tomllib.loads(dis_path.read_text()).get("disabled_pairs", [])
+        lists = tomllib.loads(dis_path.read_text())
+        pairs = tuple((e["a"], e["b"]) for e in lists.get("disabled_pairs", [])
+                      if e["a"] in names or e["b"] in names)
+        apart = tuple((e["a"], e["b"], float(e["min"])) for e in lists.get("apart_pairs", [])
                       if e["a"] in names or e["b"] in names)
     mesh_dir = PRESET_DIR / data["meshes"]
     visual = tuple((mesh_dir / p["file"], tuple(p["rgba"]))
@@ -179,7 +184,7 @@ def load_preset(name: str, state: str | None = None, tcp: np.ndarray | None = No
     tcp = np.concatenate([tcp, np.zeros(6 - len(tcp))])
     spec = spec if spec is not None else {"preset": name, "state": state}
     return Tool(name=name, capsules=caps, tcp=tcp, spec=spec, preset=name, state=state,
-                disabled=pairs, visual=visual)
+                disabled=pairs, apart=apart, visual=visual)
 
 
 # --- custom tools from primitives --------------------------------------------------------

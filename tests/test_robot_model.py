@@ -271,7 +271,7 @@ def test_disabled_pairs_are_what_the_derivation_finds():
     derive = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(derive)
     bare = load_arm_model(DEFAULT_URDF, None)
-    found, warnings = derive.derive(bare, 4000, 1)
+    found, warnings, _ = derive.derive(bare, 4000, 1)
     committed = {frozenset((e["a"], e["b"])) for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]}
     assert committed <= {frozenset((e["a"], e["b"])) for e in found}
     assert not warnings

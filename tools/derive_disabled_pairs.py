@@ -20,8 +20,12 @@ uniformly over [-pi, pi] per joint (the geometry is 2 pi periodic in every joint
   clearance and the penalties' reach, with room for what the sampling could have missed).
 
 A pair that overlaps in every sample but whose distance varies is reported and not disabled
-(it would be a real collision that the capsules cannot avoid). Re-run after editing the
-capsules.
+(it would be a real collision that the capsules cannot avoid).
+
+Every other pair whose sampled minimum is above ``APART_FROM`` (5 mm) is listed in
+``[[apart_pairs]]`` with that minimum: the planner skips it for a problem whose clearance is at
+least ``robot.APART_SPARE`` (5 mm) below it (it cannot come that close; its penalty would only
+push at it for nothing). Re-run after editing the capsules.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from planner.robot import DEFAULT_COLLISION, DEFAULT_LIMITS, DEFAULT_URDF, DOF, 
 
 NEVER = 0.08  # m
 FIXED = 0.005  # m: a positive distance that varies less than this cannot change
+APART_FROM = 0.005  # m: pairs never closer than this are listed with their minimum
 
 
 def pair_distances(arm, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -65,7 +70,7 @@ def candidate_pairs(arm) -> np.ndarray:
     return np.array(out, dtype=int).reshape(-1, 2)
 
 
-def derive(arm, samples: int, seed: int) -> tuple[list[dict], list[str]]:
+def derive(arm, samples: int, seed: int) -> tuple[list[dict], list[str], list[dict]]:
     rng = np.random.default_rng(seed)
     pairs = candidate_pairs(arm)
     lo = np.full(len(pairs), np.inf)
@@ -74,7 +79,7 @@ def derive(arm, samples: int, seed: int) -> tuple[list[dict], list[str]]:
         q = rng.uniform(-np.pi, np.pi, (min(samples, 2000), DOF))
         d = pair_distances(arm, q, pairs)
         lo, hi = np.minimum(lo, d.min(axis=0)), np.maximum(hi, d.max(axis=0))
-    disabled, warnings = [], []
+    disabled, warnings, apart = [], [], []
     names = [c.name for c in arm.capsules]
     for (i, j), dmin, dmax in zip(pairs, lo, hi):
         a, b = names[i], names[j]
@@ -87,13 +92,20 @@ def derive(arm, samples: int, seed: int) -> tuple[list[dict], list[str]]:
             disabled.append({"a": a, "b": b, "reason": f"fixed: distance {dmin:.4f}-{dmax:.4f} m whatever the joints"})
         elif dmin > NEVER:
             disabled.append({"a": a, "b": b, "reason": f"never: minimum distance {dmin:.3f} m"})
-    return disabled, warnings
+        elif dmin > APART_FROM:
+            apart.append({"a": a, "b": b, "min": float(np.floor(dmin * 1e4) / 1e4)})
+    return disabled, warnings, apart
 
 
-def toml_entries(disabled: list[dict]) -> str:
+def toml_entries(disabled: list[dict], apart: list[dict]) -> str:
     lines = []
     for e in disabled:
         lines += ["[[disabled_pairs]]", f'a = "{e["a"]}"', f'b = "{e["b"]}"', f'reason = "{e["reason"]}"']
+    if apart:
+        lines += ["", "# Never closer than min (m) in any sample: skipped when the clearance is at least",
+                  "# 5 mm less (planner/robot.py, APART_SPARE)."]
+    for e in apart:
+        lines += ["[[apart_pairs]]", f'a = "{e["a"]}"', f'b = "{e["b"]}"', f'min = {e["min"]:.4f}']
     return "\n".join(lines) + "\n"
 
 
@@ -119,10 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.tool:
         from planner.tool import PRESET_DIR, _preset_data, load_preset
 
-        disabled, warnings, seen = [], [], set()
+        disabled, warnings, apart, seen = [], [], [], set()
         for state in _preset_data(args.tool)["states"]:  # every state's capsules
             tool = load_preset(args.tool, state, disabled=False)
-            found, warn = derive(load_arm_model().with_tool(tool), args.samples, args.seed)
+            found, warn, far = derive(load_arm_model().with_tool(tool), args.samples, args.seed)
+            apart += [e for e in far if (e["a"].startswith("tool.") or e["b"].startswith("tool."))
+                      and frozenset((e["a"], e["b"])) not in seen]
+            seen |= {frozenset((e["a"], e["b"])) for e in far}
             for e in found:
                 key = frozenset((e["a"], e["b"]))
                 if (e["a"].startswith("tool.") or e["b"].startswith("tool.")) and key not in seen:
@@ -130,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                     disabled.append({**e, "reason": f"{e['reason']} ({state})"})
             warnings += [f"{state}: {w}" for w in warn]
     else:
-        disabled, warnings = derive(arm, args.samples, args.seed)
+        disabled, warnings, apart = derive(arm, args.samples, args.seed)
     for e in disabled:
         print(f"{e['a']:28s} {e['b']:28s} {e['reason']}")
     for w in warnings:
@@ -141,10 +156,11 @@ def main(argv: list[str] | None = None) -> int:
         path = PRESET_DIR / f"{args.tool}_disabled.toml"
         path.write_text(HEADER.format(samples=args.samples, never=NEVER, fixed=FIXED).replace(
             "of one UR5e", f"of a UR5e carrying the {args.tool} that involve the tool") + "\n"
-            + toml_entries(disabled))
+            + toml_entries(disabled, apart))
     else:
         path = DEFAULT_COLLISION
-        path.write_text(HEADER.format(samples=args.samples, never=NEVER, fixed=FIXED) + "\n" + toml_entries(disabled))
+        path.write_text(HEADER.format(samples=args.samples, never=NEVER, fixed=FIXED) + "\n"
+                        + toml_entries(disabled, apart))
     tomllib.loads(path.read_text())
     print(f"wrote {path}")
     return 0

@@ -82,7 +82,9 @@ class Judge:
                 la, lb = arm.capsules[i].link, arm.capsules[j].link
                 linked[tuple(sorted((la, lb)))] = True
             out += [("self", a, la, a, lb) for la, lb in linked]
-            out += [("floor", a, link, a, "floor") for link in self.caps[a] if link != "base_link"]
+            # the base and the shoulder never change their height: nothing to check
+            out += [("floor", a, link, a, "floor") for link in self.caps[a]
+                    if link not in ("base_link", "shoulder_link")]
         for a in range(len(self.arms)):
             for b in range(a + 1, len(self.arms)):
                 for la in self.caps[a]:
@@ -129,7 +131,9 @@ def _base(b: np.ndarray) -> np.ndarray:
     return base_transform(b)
 
 
-def run(arms, bases, samples: int, seed: int, label: str) -> dict:
+def run(arms, bases, samples: int, seed: int, label: str, free_states: int) -> dict:
+    """Tightness over ``samples`` random configurations; refusals over random configurations
+    until ``free_states`` of them have meshes >= 2 cm apart (and touching ones are counted)."""
     judge = Judge(arms, bases)
     rng = np.random.default_rng(seed)
     problem = Problem("gap", 0.1, 0.1, tuple(
@@ -137,15 +141,20 @@ def run(arms, bases, samples: int, seed: int, label: str) -> dict:
         for k, b in enumerate(bases)), robot=arms[0].bare or arms[0])
     cell = CellCollision(problem)
     rows, states = [], []
-    for _ in range(samples):
+    drawn = 0
+    while drawn < samples or sum(m >= FREE for m, _ in states) < free_states:
         qs = [rng.uniform(-np.pi, np.pi, DOF) for _ in bases]
         d = judge.distances(qs)
-        rows += d
+        if drawn < samples:
+            rows += d
+        drawn += 1
         mesh_min = min(m for _, _, m in d)
         model_cell = cell.evaluate(np.array([qs]), gradients=False).minimum()
         states.append((mesh_min, model_cell))
+        if drawn > 200 * max(samples, free_states):
+            break  # bounded: a cell where free states are that rare
     groups = sorted({g for g, _, _ in rows})
-    report = {"label": label, "arms": len(bases), "samples": samples, "groups": {}}
+    report = {"label": label, "arms": len(bases), "samples": samples, "drawn": drawn, "groups": {}}
     for g in groups + ["all"]:
         sel = [(mo, me) for gg, mo, me in rows if (gg == g or g == "all") and 0 < me < NEAR]
         if not sel:
@@ -172,7 +181,7 @@ def print_report(rep: dict) -> None:
         print(f"  {g:6s} {s['pairs']:10d} {s['violations']:11d} {s['median_mm']:10.1f} {s['p90_mm']:6.1f} "
               f"{s['p99_mm']:6.1f} {s['max_mm']:6.1f}       {100 * s['over_10mm']:5.1f} %")
     st = rep["states"]
-    print(f"  states with meshes >= 2 cm apart: {st['free']}, refused as touching by the model: "
+    print(f"  of {rep['drawn']} random states, with meshes >= 2 cm apart: {st['free']}, refused as touching by the model: "
           f"{st['free_refused']} ({100 * st['free_refused'] / max(st['free'], 1):.1f} %); "
           f"states whose meshes touch: {st['touching']}, accepted: {st['touching_accepted']}")
 
@@ -182,7 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--urdf", type=Path, default=DEFAULT_URDF)
     ap.add_argument("--collision", type=Path, default=DEFAULT_COLLISION)
     ap.add_argument("--tool", default=None, help="preset[:state] every arm carries")
-    ap.add_argument("--samples", type=int, default=1000, help="configurations per cell")
+    ap.add_argument("--samples", type=int, default=1000, help="configurations per cell (tightness)")
+    ap.add_argument("--free-states", type=int, default=200,
+                    help="states with meshes >= 2 cm apart to draw per cell (refusals)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--label", default="model")
     ap.add_argument("--json", type=Path)
@@ -195,9 +206,10 @@ def main(argv: list[str] | None = None) -> int:
             spec["state"] = state
         arm = arm.with_tool(parse_tool(spec, "tool"))
     t0 = time.time()
-    reports = [run([arm], [np.zeros(4)], args.samples, args.seed, f"{args.label}, one arm"),
+    reports = [run([arm], [np.zeros(4)], args.samples, args.seed, f"{args.label}, one arm",
+                   args.free_states),
                run([arm, arm], list(CELL_BASES), args.samples, args.seed + 1,
-                   f"{args.label}, dual cell")]
+                   f"{args.label}, dual cell", args.free_states)]
     for rep in reports:
         print_report(rep)
     print(f"({time.time() - t0:.0f} s)")

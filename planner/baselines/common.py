@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..collision import CellCollision
-from ..kinematics import axis_reach_bounds
 from ..plan import Plan
 from ..problem import Problem
 from ..robot import DOF
@@ -83,7 +82,7 @@ class MotionChecker:
         self.margin, self.target_motion, self.min_interval = margin, target_motion, min_interval
         self.n = problem.n_arms
         self.stats = CheckStats()
-        R = axis_reach_bounds(problem.robot)
+        R = cell.reach_bounds()
         self.R = R
         # self pairs: relative motion only through the joints between the two links
         hi, between = cell.self_pair_motion(DOF)
