@@ -446,6 +446,8 @@ def add_bench(subparsers) -> None:
                    help="RRT* planning time (anytime; the paper used 15 s; default 5)")
     p.add_argument("--out", "-o", type=Path, default=Path("bench-out"),
                    help="output directory (default bench-out/)")
+    p.add_argument("--save-plans", action="store_true",
+                   help="also write every plan to <out>/plans/<scenario>/<planner or variant>/<name>.json")
     _add_planner_arguments(p, variant=False)
     _add_generator_arguments(p)
     p.set_defaults(func=cmd_bench)
@@ -517,6 +519,8 @@ def cmd_bench(args) -> int:
     counts: dict[tuple[str, str], list[int]] = {}
 
     def on_result(scenario, variant, index, total, plan):
+        if args.save_plans and plan is not None:  # for tools/mesh_check.py and later looks
+            plan.save(out / "plans" / scenario / variant / f"{plan.problem}.json")
         c = counts.setdefault((scenario, variant), [0, 0])
         c[0] += 1
         c[1] += int(plan is not None and plan.success)

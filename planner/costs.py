@@ -92,13 +92,19 @@ class GameCost:
         self.goal = np.array([a.goal for a in problem.arms])  # (N, 6)
         lim = problem.robot.limits
         self.v_lim = lim.velocity * weights.velocity_fraction
-        # Acceleration bound per step: the limit, and at the first and last step what the jerk
-        # limit can ramp from / to rest within half a step (the plan starts and ends at rest
-        # with zero acceleration, and the executor's jerk-limited interpolation must follow).
+        # Acceleration bound per step: the limit, and at the first two and last two steps what
+        # the jerk limit allows from / to rest (the plan starts and ends at rest with zero
+        # acceleration, and the executor's jerk-limited segment from rest must reach the first
+        # knot's state, with the knot acceleration (u0 + u1) / 2, within dt). Measured with
+        # Ruckig (J = 50 rad/s^3, dt = 0.1 s): every |u0| <= 0.15 J dt with |u1| <= 0.34 J dt
+        # fits in dt. (Half of J dt on the first step alone, the bound before, let plans through
+        # that the Ruckig check rejected.)
         T = problem.steps
         self.a_lim = np.tile(lim.acceleration * weights.acceleration_fraction, (T, 1))
-        ramp = weights.acceleration_fraction * 0.5 * lim.jerk * problem.dt
-        self.a_lim[[0, T - 1]] = np.minimum(self.a_lim[[0, T - 1]], ramp)
+        jerk_dt = weights.acceleration_fraction * lim.jerk * problem.dt
+        for steps, share in (((0, T - 1), 0.15), ((1, T - 2), 0.34)):
+            idx = [k for k in steps if 0 <= k < T]
+            self.a_lim[idx] = np.minimum(self.a_lim[idx], share * jerk_dt)
         self.a_lim = self.a_lim[:, None, :]  # (T, 1, 6) broadcast over arms
         self.q_lo = lim.position_lower + weights.position_margin
         self.q_hi = lim.position_upper - weights.position_margin

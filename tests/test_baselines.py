@@ -177,14 +177,14 @@ def test_segment_check_catches_a_graze_between_samples():
     coarse = np.linspace(0, 1, k0 + 1)[:, None, None]
     f_mid = (k0 // 2 + 0.5) / k0  # halfway between two samples
     cell = checker.cell
-    c = cell.capsule_names.index("forearm")
+    c = cell.capsule_names[0].index("forearm.forearm_tube")
     w0, w1, _ = cell.capsule_axes((start + f_mid * (goal - start))[None])
-    center = 0.5 * (w0[0, 0, c] + w1[0, 0, c]) + np.array([0, 0, cell.radius[c] + 0.05])
+    center = 0.5 * (w0[0, 0, c] + w1[0, 0, c]) + np.array([0, 0, cell.radius[0, c] + 0.05])
     fr = np.linspace(0, 1, 4001)[:, None, None]
     W0, W1, _ = cell.capsule_axes(start + fr * (goal - start))
     mv = cell.moving
     near = closest_point_segment(W0[:, 0, mv], W1[:, 0, mv], center)
-    surface = (np.linalg.norm(near - center, axis=-1) - cell.radius[mv]).min(axis=1)
+    surface = (np.linalg.norm(near - center, axis=-1) - cell.radius[0, mv]).min(axis=1)
     radius = float(surface.min() - (checker.margin - 3e-4))
     graze = box_problem([{"type": "sphere", "center": center.tolist(), "radius": radius}])
     checker = MotionChecker(graze)

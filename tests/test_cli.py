@@ -66,8 +66,8 @@ def test_plan_solves_the_default_problem(tmp_path):
     ("dt = 0.1", "dt = nan", "dt"),
     ('name = "a1"', 'name = "a0"', "arms[1].name"),
     # shoulder_lift +1.6: the upper arm points into the floor
-    ("goal = [3.942, -1.6, 1.6, -1.571, -1.571, 0.0]\n\n[[arms]]",
-     "goal = [3.942, 1.6, 1.6, -1.571, -1.571, 0.0]\n\n[[arms]]", "arms[0].goal"),
+    ('goal = [3.942, -1.6, 1.6, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]',
+     'goal = [3.942, 1.6, 1.6, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]', "arms[0].goal"),
 ])
 def test_plan_rejects_bad_problem(tmp_path, old, new, field):
     bad = tmp_path / "bad.toml"

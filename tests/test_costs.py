@@ -312,21 +312,23 @@ def test_env_distance_gradients(cell):
     # an arm's own base is masked (self-collision covers it); everything else is evaluated
     own = _env_columns(cell, ~finite)
     for a, name in enumerate(("left:base", "right:base")):
-        col = cell.env_names.index(name)
-        assert np.all(own[:, a, :, col]) and not np.any(own[:, 1 - a, :, col])
-    assert finite.sum() == finite.size - 4 * 2 * len(cell.moving)
+        cols = [k for k, n in enumerate(cell.env_names) if n == name]  # one per base capsule
+        assert len(cols) == len(cell.static)
+        assert np.all(own[:, a][..., cols]) and not np.any(own[:, 1 - a][..., cols])
+    assert finite.sum() == finite.size - 4 * 2 * len(cell.moving) * len(cell.static)
     for a in range(2):
         ours = dist.env.grad[:, a]
         ref = fd[a][:, a]
         ok = finite[:, a]
-        np.testing.assert_allclose(ours[ok], ref[ok], atol=1e-6)
+        # (1e-5: central differences at h=1e-6 where two closest-point pairs nearly tie)
+        np.testing.assert_allclose(ours[ok], ref[ok], atol=1e-5)
         # env distances of arm a never depend on the other arm's joints (its base is fixed)
         np.testing.assert_allclose(fd[1 - a][:, a][ok], 0.0, atol=1e-6)
     # every kind of object got a non-trivial gradient somewhere
     g = _env_columns(cell, np.linalg.norm(dist.env.grad, axis=-1))
     for kind in ("floor", "left:base", "right:base", "sphere", "box", "cylinder"):
-        col = cell.env_names.index(kind)
-        assert np.nanmax(np.where(_env_columns(cell, finite)[..., col], g[..., col], 0)) > 0.05, kind
+        cols = [k for k, n in enumerate(cell.env_names) if n == kind]
+        assert np.nanmax(np.where(_env_columns(cell, finite)[..., cols], g[..., cols], 0)) > 0.05, kind
 
 
 def test_env_gradients_with_default_coal_tolerance(problem):
@@ -346,7 +348,7 @@ def test_env_gradients_with_default_coal_tolerance(problem):
         np.testing.assert_allclose(ours[analytic], ref[analytic], atol=1e-7)
         coal_ok = ok & coal_mask[None]
         np.testing.assert_allclose(ours[coal_ok], ref[coal_ok], atol=2e-3)
-    assert n_env == 6
+    assert n_env == 4 + 2 * len(cell.static)  # floor, sphere, box, cylinder, two bases
 
 
 def test_culled_coal_pairs_are_far_lower_bounds(problem):

@@ -279,8 +279,8 @@ def test_start_in_collision_with_an_obstacle(tmp_path):
 
 
 def test_goal_in_collision(tmp_path):
-    # the zero configuration lays the arm out just above the floor: the wrist touches it
-    data = _with_arm("goal", [0.0] * 6, arm=1)
+    # the upper arm pointing below the horizontal: the wrist is in the floor
+    data = _with_arm("goal", [0.0, 0.5, 0.0, 0.0, 0.0, 0.0], arm=1)
     with pytest.raises(ProblemError, match=r"^arms\[1\]\.goal: in collision: .*floor"):
         load_problem(write(tmp_path, data))
     # a folded elbow: self-collision

@@ -245,9 +245,13 @@ def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
     pairs = {frozenset((names[i], names[j])) for i, j in arm.self_pairs}
     assert len(pairs) == len(arm.self_pairs)  # no duplicates
     assert all(i < j for i, j in arm.self_pairs)
-    entries = tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]
+    data = tomllib.loads(DEFAULT_COLLISION.read_text())
+    entries = data["disabled_pairs"]
     disabled = {frozenset((e["a"], e["b"])) for e in entries}
     assert all(e["reason"].split(":")[0] in ("always", "fixed", "never") for e in entries)
+    # pairs that never come within the default clearance + 5 mm are not checked either
+    apart = {frozenset((e["a"], e["b"])) for e in data.get("apart_pairs", []) if e["min"] >= 0.015}
+    disabled |= apart
     for i, j in arm.self_pairs:
         assert abs(caps[i].joint - caps[j].joint) > 1, (names[i], names[j])
         assert frozenset((names[i], names[j])) not in disabled
@@ -259,7 +263,7 @@ def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
             assert (key in pairs) != excluded, (names[i], names[j])
     # the pairs that collide in practice are checked
     for a, b in (("forearm.forearm_tube", "wrist_3.flange"), ("base.base_body", "wrist_2.wrist_3_housing"),
-                 ("shoulder.pan_housing", "wrist_1.wrist_2_housing"),
+                 ("shoulder.pan_housing", "wrist_3.flange"),
                  ("upper_arm.upper_arm_tube", "wrist_2.wrist_3_housing")):
         assert frozenset((a, b)) in pairs, (a, b)
 
@@ -275,6 +279,21 @@ def test_disabled_pairs_are_what_the_derivation_finds():
     committed = {frozenset((e["a"], e["b"])) for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]}
     assert committed <= {frozenset((e["a"], e["b"])) for e in found}
     assert not warnings
+
+
+def test_apart_pairs_are_checked_when_the_clearance_needs_them(arm):
+    """A pair never closer than d is skipped at clearance c only when d >= c + 5 mm."""
+    data = tomllib.loads(DEFAULT_COLLISION.read_text())
+    names = [c.name for c in arm.capsules]
+    entry = min(data["apart_pairs"], key=lambda e: -e["min"])
+    key = frozenset((entry["a"], entry["b"]))
+
+    def checked(model):
+        return key in {frozenset((names[i], names[j])) for i, j in model.self_pairs}
+
+    assert not checked(arm.for_clearance(entry["min"] - 0.006))
+    assert checked(arm.for_clearance(entry["min"] - 0.004))
+    assert checked(arm.for_clearance(0.2))
 
 
 def test_unknown_disabled_pair_is_rejected(tmp_path):

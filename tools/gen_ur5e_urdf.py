@@ -99,7 +99,7 @@ def _f(x: float) -> str:
 def _inertia_xml(mass: float, capsules: list) -> str:
     """Solid-cylinder inertia about the capsules' centroid: a plausible model for PyBullet."""
     pts = np.array([p for _, p0, p1, _ in capsules for p in (p0, p1)])
-    com = pts.mean(axis=0)
+    com = np.round(pts.mean(axis=0), 3)  # a plausible centre of mass; mm is enough
     r = max(c[3] for c in capsules)
     length = max(float(np.linalg.norm(np.subtract(p1, p0))) for _, p0, p1, _ in capsules) + r
     ixx = mass * (3 * r * r + length * length) / 12.0

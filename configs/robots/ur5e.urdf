@@ -4,7 +4,7 @@
 <robot name="ur5e">
   <link name="base_link">
     <inertial>
-      <origin xyz="-6.5e-05 4e-05 0.0440175" rpy="0 0 0"/>
+      <origin xyz="-0.0 0.0 0.044" rpy="0 0 0"/>
       <mass value="4.0"/>
       <inertia ixx="0.008059754233333334" ixy="0" ixz="0" iyy="0.008059754233333334" iyz="0" izz="0.0120218018"/>
     </inertial>
@@ -29,7 +29,7 @@
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="-0.0003125 -0.019262500000000002 0.1620375" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.019 0.162" rpy="0 0 0"/>
       <mass value="3.761"/>
       <inertia ixx="0.012529389739610063" ixy="0" ixz="0" iyy="0.012529389739610063" iyz="0" izz="0.00873383651125"/>
     </inertial>
@@ -59,7 +59,7 @@
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.211774 -0.000172 0.135244" rpy="0 0 0"/>
+      <origin xyz="-0.212 -0.0 0.135" rpy="0 0 0"/>
       <mass value="8.058"/>
       <inertia ixx="0.06367931263930751" ixy="0" ixz="0" iyy="0.06367931263930751" iyz="0" izz="0.0169911133044"/>
     </inertial>
@@ -106,7 +106,7 @@
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.17019 -0.00039375 0.013343750000000001" rpy="0 0 0"/>
+      <origin xyz="-0.17 -0.0 0.013" rpy="0 0 0"/>
       <mass value="2.846"/>
       <inertia ixx="0.02724300262758611" ixy="0" ixz="0" iyy="0.02724300262758611" iyz="0" izz="0.006183570227200001"/>
     </inertial>
@@ -149,7 +149,7 @@
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="0.00021250000000000002 -0.0014199999999999985 0.11454" rpy="0 0 0"/>
+      <origin xyz="0.0 -0.001 0.115" rpy="0 0 0"/>
       <mass value="1.37"/>
       <inertia ixx="0.001934539600360545" ixy="0" ixz="0" iyy="0.001934539600360545" iyz="0" izz="0.00121410085"/>
     </inertial>
@@ -179,7 +179,7 @@
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="9.5e-05 0.0013850000000000008 0.0868" rpy="0 0 0"/>
+      <origin xyz="0.0 0.001 0.087" rpy="0 0 0"/>
       <mass value="1.3"/>
       <inertia ixx="0.0021289591799334476" ixy="0" ixz="0" iyy="0.0021289591799334476" iyz="0" izz="0.0013080727399999998"/>
     </inertial>
@@ -209,7 +209,7 @@
   </link>
   <link name="wrist_3_link">
     <inertial>
-      <origin xyz="-0.00038 -0.0008 0.07209" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.001 0.072" rpy="0 0 0"/>
       <mass value="0.365"/>
       <inertia ixx="0.0002313895721666667" ixy="0" ixz="0" iyy="0.0002313895721666667" iyz="0" izz="0.0003470843582500001"/>
     </inertial>

@@ -48,7 +48,8 @@ from .timing import time_parameterize
 
 @dataclass(frozen=True)
 class ChompOptions:
-    epsilon: float = 0.06  # m: obstacle potential margin
+    epsilon: float = 0.08  # m: obstacle potential margin (0.06 with the CAD-fitted capsules left the
+    # tests' box sweep stuck grazing the box: the potential fades out too close to the target)
     obstacle_weight: float = 1.0
     smoothness_weight: float = 1.0  # lambda
     learning_rate: float = 0.05  # 1 / eta

@@ -1,0 +1,181 @@
+"""Check plans against UR's CAD meshes over their continuous motion (independent of the capsules).
+
+    pip install -e '.[cad]'
+    ilqarm bench --count 50 --scenarios cell,cell_obs --save-plans --out bench-out/
+    python tools/mesh_check.py bench-out/                  # every saved successful plan
+    python tools/mesh_check.py --problem P.toml --plan plan.json
+
+Each plan's motion (constant acceleration between knots, as the executor follows it) is sampled
+every ``--step`` seconds (default 5 ms: at the UR5e's 3.14 rad/s, ~3 mm at the wrist); at every
+sample, every pair of meshes that could touch is measured with coal on the CAD triangles:
+every non-adjacent link pair of one arm (whatever the disabled-pair list says), every link of
+one arm against every link of another, every moving link against the floor and the obstacles
+(and the tools' meshes with all of it, except their own wrist 3). Pairs whose capsules are more
+than 5 cm apart are not measured (the capsules enclose the meshes). A plan fails when a pair
+is closer than ``--contact`` (default 0: touching). Prints the smallest mesh distance of each
+plan and a summary; exit 1 if any plan touches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from planner import cad  # noqa: E402
+from planner.collision import CellCollision  # noqa: E402
+from planner.plan import Plan  # noqa: E402
+from planner.problem import load_problem  # noqa: E402
+from planner.robot import DOF, TOOL_LINK, base_transform  # noqa: E402
+
+SCREEN = 0.05  # m: capsule distance above which the meshes are not measured
+
+
+class MeshJudge:
+    """Mesh distances of every pair that could touch, for one problem's cell."""
+
+    def __init__(self, problem):
+        import coal
+
+        self.problem = problem
+        self.cell = CellCollision(problem)
+        meshes = cad.ur5e_link_meshes()
+        per_arm = []
+        for a, arm in enumerate(problem.arm_models):
+            links = dict(meshes)
+            if arm.tool is not None:
+                links[TOOL_LINK] = arm.tool.mesh()
+            per_arm.append(links)
+        self.mesh = cad.MeshCell(problem.robot, np.array([base_transform(a.base) for a in problem.arms]),
+                                 per_arm)
+        self.links = [list(m) for m in per_arm]
+        self.obstacles = []
+        for o in problem.obstacles:
+            if o.type == "box":
+                shape = coal.Box(*(float(v) for v in o.size))
+            elif o.type == "sphere":
+                shape = coal.Sphere(float(o.radius))
+            else:
+                shape = coal.Cylinder(float(o.radius), float(o.length))
+            self.obstacles.append((o.type, shape, coal.Transform3s(np.eye(3), o.center.astype(float))))
+        self._coal = coal
+        order = list(cad.UR5E_LINKS) + [TOOL_LINK]
+        self.pairs = []  # (arm a, link a, arm b, link b)
+        n = problem.n_arms
+        for a in range(n):
+            names = [ln for ln in order if ln in self.links[a]]
+            for i, la in enumerate(names):
+                for lb in names[i + 1:]:
+                    if not self._adjacent(la, lb):
+                        self.pairs.append((a, la, a, lb))
+            for b in range(a + 1, n):
+                for la in names:
+                    for lb in [ln for ln in order if ln in self.links[b]]:
+                        if not (la == "base_link" and lb == "base_link"):
+                            self.pairs.append((a, la, b, lb))
+
+    @staticmethod
+    def _adjacent(la: str, lb: str) -> bool:
+        order = list(cad.UR5E_LINKS)
+        if TOOL_LINK in (la, lb):
+            other = lb if la == TOOL_LINK else la
+            return other in ("wrist_3_link", TOOL_LINK)
+        return abs(order.index(la) - order.index(lb)) <= 1
+
+    def minimum(self, q: np.ndarray) -> tuple[float, str]:
+        """Smallest mesh distance at configuration q (N, 6) and what it is between."""
+        if self.cell.evaluate(q[None], gradients=False, exact_below=SCREEN).minimum() >= SCREEN:
+            return SCREEN, "(capsules farther than the screen)"
+        poses = [self.mesh.link_poses(a, q[a]) for a in range(self.problem.n_arms)]
+        best, what = np.inf, ""
+        for a, la, b, lb in self.pairs:
+            d = self.mesh.distance(a, la, poses[a][la], b, lb, poses[b][lb])
+            if d < best:
+                best, what = d, f"{self.problem.arms[a].name}/{la} - {self.problem.arms[b].name}/{lb}"
+        coal = self._coal
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        for a in range(self.problem.n_arms):
+            for link in self.links[a]:
+                if link in ("base_link",):
+                    continue
+                pose = poses[a][link]
+                d = self.mesh.floor_distance(a, link, pose)
+                if d < best:
+                    best, what = d, f"{self.problem.arms[a].name}/{link} - floor"
+                model = self.mesh._models[a][link]
+                tf = coal.Transform3s(pose[:3, :3], pose[:3, 3])
+                for i, (kind, shape, otf) in enumerate(self.obstacles):
+                    res.clear()
+                    d = float(coal.distance(model, tf, shape, otf, req, res))
+                    if d < best:
+                        best, what = d, f"{self.problem.arms[a].name}/{link} - obstacle {i} ({kind})"
+        return float(best), what
+
+
+def motion_samples(plan: Plan, step: float) -> np.ndarray:
+    """Configurations (S, N, 6) along the plan's constant-acceleration motion, every ``step`` s."""
+    q, qd, qdd = np.asarray(plan.q), np.asarray(plan.qd), np.asarray(plan.qdd)
+    k = max(1, int(np.ceil(plan.dt / step)))
+    tau = (np.arange(k) / k * plan.dt)[None, :, None, None]
+    out = q[:-1, None] + qd[:-1, None] * tau + 0.5 * qdd[:, None] * tau ** 2
+    return np.concatenate([out.reshape(-1, *q.shape[1:]), q[-1:]])
+
+
+def check(problem, plan: Plan, step: float) -> tuple[float, str, float]:
+    judge = MeshJudge(problem)
+    best, what, when = np.inf, "", 0.0
+    for i, q in enumerate(motion_samples(plan, step)):
+        d, w = judge.minimum(q)
+        if d < best:
+            best, what, when = d, w, i * plan.dt / max(1, int(np.ceil(plan.dt / step)))
+    return best, what, when
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("bench", nargs="?", type=Path, help="an `ilqarm bench --save-plans` output directory")
+    ap.add_argument("--problem", type=Path)
+    ap.add_argument("--plan", type=Path)
+    ap.add_argument("--step", type=float, default=0.005, help="seconds between samples")
+    ap.add_argument("--contact", type=float, default=0.0, help="fail below this mesh distance (m)")
+    ap.add_argument("--json", type=Path, help="write every plan's result")
+    args = ap.parse_args(argv)
+    jobs = []
+    if args.problem and args.plan:
+        jobs.append((args.problem, args.plan))
+    elif args.bench:
+        for plan_path in sorted((args.bench / "plans").glob("*/*/*.json")):
+            scenario = plan_path.parent.parent.name
+            jobs.append((args.bench / "instances" / scenario / f"{plan_path.stem}.toml", plan_path))
+    else:
+        ap.error("give a bench directory or --problem and --plan")
+    results, touching = [], 0
+    for problem_path, plan_path in jobs:
+        plan = Plan.load(plan_path)
+        if not plan.success:
+            continue
+        problem = load_problem(problem_path)
+        d, what, when = check(problem, plan, args.step)
+        bad = d <= args.contact
+        touching += bad
+        results.append({"plan": str(plan_path), "min_mesh_distance": d, "between": what, "t": when,
+                        "touching": bool(bad)})
+        print(f"{'TOUCH' if bad else 'ok   '} {plan_path.parent.name}/{plan_path.stem}: "
+              f"{d * 1e3:7.1f} mm  {what} at t = {when:.2f} s", flush=True)
+    if results:
+        ds = np.array([r["min_mesh_distance"] for r in results])
+        print(f"{len(results)} plans: {touching} touching; smallest mesh distance "
+              f"{ds.min() * 1e3:.1f} mm, median {np.median(ds) * 1e3:.1f} mm")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 1 if touching else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
