@@ -19,7 +19,7 @@ import numpy as np
 
 from planner.problem import Obstacle, Problem, ProblemError, parse_problem, read_problem_file
 from planner.robot import DOF
-from planner.tool import Tool, ToolError, parse_tool
+from planner.tool import Tool, ToolError, parse_tool, same_tool, tool_to_dict
 
 from .protocol import ProtocolError, validate_name
 
@@ -105,6 +105,11 @@ def load_setup(cell_path: str | Path | None = None, problem_path: str | Path | N
                 if not np.allclose(a.base, cell_arms[a.name], atol=1e-6):
                     raise ValueError(f"problem arm {a.name!r} base {list(a.base)} differs from "
                                      f"the cell's {list(cell_arms[a.name])}")
+                cell_arm = next(c for c in cell.arms if c.name == a.name)
+                cell_tool = parse_tool(cell_arm.tool) if cell_arm.tool is not None else None
+                if not same_tool(a.tool, cell_tool):
+                    raise ValueError(f"problem arm {a.name!r} carries {tool_to_dict(a.tool)}, the "
+                                     f"cell's {tool_to_dict(cell_tool)}: plan with the cell's tool")
             setup = from_problem(problem, name)
             setup = CellSetup(name, setup.arms, setup.obstacles, dict(cell.extra))
         else:

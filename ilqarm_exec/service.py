@@ -408,17 +408,19 @@ class Service:
                                             query.payload.to_bytes() if query.payload is not None else b"")
 
     def _job_plan(self, job: Job, payload: bytes, execute: bool) -> None:
-        from planner.solver import PlannerOptions, plan as run_planner
+        from planner.strategy import StrategyOptions, plan as run_planner
 
         req = parse_problem_request(payload, self.robot, allow_wait=execute)
         problem = req.problem
         problem_in_cell(problem, self.cell)
         if execute:
             self._check_start([a.start for a in problem.arms])
-        overrides = {"time_limit": min(req.time_limit or self.settings.max_time_limit, self.settings.max_time_limit),
-                     "max_iterations": min(req.max_iterations or PlannerOptions.max_iterations,
-                                           self.settings.max_iterations)}
-        options = PlannerOptions.variant("full", **overrides)
+        # the planning strategy, like `ilqarm plan` / `run`: max_iterations is the game's first
+        # stage budget, time_limit all stages'
+        options = StrategyOptions(
+            time_limit=min(req.time_limit or self.settings.max_time_limit, self.settings.max_time_limit),
+            game_iterations=min(req.max_iterations or StrategyOptions.game_iterations,
+                                self.settings.max_iterations))
         self._open_recorder(job, problem.name, "process" if execute else "thread")
         if job.recorder is not None:
             job.recorder.record_problem(problem, options)

@@ -185,7 +185,10 @@ def parse_execute_request(payload: bytes, plans: dict[str, Plan]) -> ExecuteRequ
 
 
 def problem_in_cell(problem: Problem, cell) -> None:
-    """The problem's arms must be the cell's, in its order, on its bases (RequestError)."""
+    """The problem's arms must be the cell's, in its order, on its bases, with its tools
+    (RequestError)."""
+    from planner.tool import ToolError, parse_tool, same_tool, tool_to_dict
+
     names = [a.name for a in cell.arms]
     if [a.name for a in problem.arms] != names:
         raise RequestError("bad_problem", f"the arms must be the cell's {names}, in this order", "arms")
@@ -193,6 +196,13 @@ def problem_in_cell(problem: Problem, cell) -> None:
         if not np.allclose(arm.base, cell_arm.base, atol=1e-6):
             raise RequestError("bad_problem", f"base {arm.base.tolist()} is not the cell's "
                                               f"{list(cell_arm.base)}", f"arms[{i}].base")
+        try:
+            cell_tool = parse_tool(cell_arm.tool) if getattr(cell_arm, "tool", None) is not None else None
+        except ToolError:
+            cell_tool = None  # the cell file was checked when it was loaded
+        if not same_tool(arm.tool, cell_tool):
+            raise RequestError("bad_problem", f"tool {tool_to_dict(arm.tool)} is not the cell's "
+                                              f"{tool_to_dict(cell_tool)}", f"arms[{i}].tool")
 
 
 def validate_plan_in_cell(plan: Plan, cell) -> dict[str, Any]:

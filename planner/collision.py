@@ -105,6 +105,7 @@ class CellCollision:
         models = problem.arm_models
         self.arm_models = models
         self.n_arms = n = problem.n_arms
+        self.clearance = problem.clearance  # what the problem's plans must keep
         self.bases = np.array([base_transform(a.base) for a in problem.arms])
         self.cull_distance = cull_distance
         C = max(len(m.capsules) for m in models)

@@ -257,7 +257,8 @@ def cube_states(cell: CellCollision, reach: np.ndarray, settings: CertificateSet
     children = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
     while True:
         size = 2 * math.pi / n
-        verdict = _classify(cell, -math.pi + (idx + 0.5) * size, size / 2, settings.clearance,
+        clearance = cell.clearance if settings.clearance is None else settings.clearance
+        verdict = _classify(cell, -math.pi + (idx + 0.5) * size, size / 2, clearance,
                             margins, settings.chunk)
         evaluated += len(idx)
         last = n == settings.cells

@@ -24,6 +24,7 @@ A tool collides with everything except its own wrist 3 (the flange it is bolted 
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -389,3 +390,10 @@ def tool_to_dict(tool: Tool | None) -> Any:
         return out
     return {"name": tool.name, "primitives": [_plain(p) for p in tool.spec["primitives"]],
             "tcp": tool.tcp.tolist()}
+
+
+def same_tool(a: Tool | None, b: Tool | None) -> bool:
+    """Whether two tools are the same tool (preset and state, or the same primitives and TCP)."""
+    def canon(t):
+        return None if t is None else json.dumps(tool_to_dict(t), sort_keys=True, default=float)
+    return canon(a) == canon(b)

@@ -24,11 +24,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_reduced_ur5e_keeps_the_capsules_the_wrist_does_not_move():
-    arm = reduced_arm(load_arm_model())
-    assert [c.name for c in arm.capsules] == ["base", "shoulder", "upper_arm", "elbow",
-                                              "forearm", "wrist_1"]
-    names = [(arm.capsules[a].name, arm.capsules[b].name) for a, b in arm.self_pairs]
-    assert ("base", "forearm") in names and ("upper_arm", "wrist_1") in names
+    full = load_arm_model()
+    arm = reduced_arm(full)
+    kept = [c.name for c in arm.capsules]
+    # every capsule of the links up to the forearm; of the wrist links only what lies on the
+    # wrist 1 axis (none of the fitted ones: they are nudged off it)
+    assert kept == [c.name for c in full.capsules if c.joint <= 3 or c.name in kept]
+    assert all(c.joint <= 4 for c in arm.capsules)
+    assert {c.link for c in arm.capsules} >= {"base_link", "shoulder_link", "upper_arm_link", "forearm_link"}
+    names = {frozenset((arm.capsules[a].name, arm.capsules[b].name)) for a, b in arm.self_pairs}
+    assert frozenset(("base.base_body", "forearm.wrist_1_housing")) in names
     bounds = displacement_bounds(arm)
     assert np.all(bounds[0] == 0)  # the base never moves
     assert np.all(bounds[:, 0] >= bounds[:, 1]) and np.all(bounds[:, 1] >= bounds[:, 2])
@@ -69,22 +74,24 @@ def test_blocked_and_clear_cubes_hold_everywhere_inside():
         dist = cell.evaluate(q, gradients=False)
         closest = np.minimum(dist.self_.d.reshape(len(q), -1).min(axis=1),
                              dist.env.d.reshape(len(q), -1).min(axis=1))
+        clearance = problem.clearance  # settings.clearance None: the problem's
         if state == BLOCKED:
-            assert np.all(closest < settings.clearance)
+            assert np.all(closest < clearance)
         else:
-            assert np.all(closest > settings.clearance)
+            assert np.all(closest > clearance)
 
 
 def test_always_occupied_volumes_are_inside_the_other_arm_in_any_configuration():
     problem = generate_instance("cell_obs", 19)
     volumes = always_occupied(problem, 1)
-    assert [v["type"] for v in volumes] == ["cylinder", "sphere"]  # base, shoulder ball
+    kinds = [v["type"] for v in volumes]  # the base's cylinder(s), the shoulder capsules' balls
+    assert "cylinder" in kinds and "sphere" in kinds and set(kinds) == {"cylinder", "sphere"}
     cell = CellCollision(problem)
     rng = np.random.default_rng(3)
     q = np.zeros((300, 2, DOF))
     q[:, 0] = rng.uniform(-2 * math.pi, 2 * math.pi, (300, DOF))
     w0, w1, _ = cell.capsule_axes(q)
-    a0, a1, radius = w0[:, 0], w1[:, 0], cell.radius  # arm a0's capsules (300, C, 3)
+    a0, a1, radius = w0[:, 0], w1[:, 0], cell.radius[0]  # arm a0's capsules (300, C, 3)
     for v in volumes:
         c = np.array(v["center"])
         if v["type"] == "sphere":

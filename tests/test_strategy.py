@@ -24,8 +24,8 @@ DATA = Path(__file__).resolve().parent / "data"
 
 @pytest.fixture(scope="module")
 def stuck():
-    """A ring2_obs benchmark instance (seed 0, index 0) where the pure game fails: its 200
-    iterations end near an obstacle, short of the goal (straight, then retract)."""
+    """A ring2_obs benchmark instance (seed 0, index 8) where the pure game fails: it ends in
+    contact (straight, then retract)."""
     return load_problem(DATA / "ring2_obs_game_stuck.toml")
 
 
@@ -55,7 +55,7 @@ def test_refined_plan_is_shorter_than_the_sampling_path(stuck, stuck_plan):
     (warm,) = [s for s in stuck_plan.validation["strategy"]["stages"] if s["route"] == "ilq:rrt-warm"]
     start, goal = start_goal(stuck)
     sl = float(np.sum(np.linalg.norm(goal - start, axis=-1)))
-    assert stuck_plan.path_length() / sl < 1.10
+    assert stuck_plan.path_length() / sl < 1.15  # (a detour round an obstacle: 1.10 here)
     # the sampling path's stacked-space length vs the plan's (same metric)
     stacked = polyline_length(stuck_plan.q)
     assert stacked < warm["path"]["length"]
@@ -113,5 +113,6 @@ def test_no_sampling_path_leaves_the_best_game_plan_unsolved(stuck):
     assert len(tries) >= 4
     assert "around start and goal" in tries[0] and "whole joint range" in tries[1]
     assert "around start and goal" in tries[2]
-    assert all(f"edge margin {options.sampling.margin * 100:.2f} cm" in t for t in tries)
+    margin = stuck.clearance + options.sampling.margin  # the sampler's margin: beyond the clearance
+    assert all(f"edge margin {margin * 100:.2f} cm" in t for t in tries)
     assert 4.0 <= result.planning_time_s < 10.0  # it stops at the limit (one last try may overrun)
