@@ -18,7 +18,8 @@ computes the model's distance (the closest pair of the two links' capsules) and 
 
 and what ``load_problem`` does with the states whose meshes are all at least 2 cm apart
 (refused: the model says they touch) and with states whose meshes touch (accepted: must be
-none).
+none). (UR's base and the upper arm's shoulder housing are 17 mm apart whatever the joints: that
+pair does not count against "2 cm apart".)
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ from planner.tool import parse_tool  # noqa: E402
 
 NEAR = 0.10  # m: pairs whose meshes are closer than this are reported
 FREE = 0.02  # m: a state "with meshes >= 2 cm apart"
+# Link pairs whose meshes are never 2 cm apart, whatever the joints: UR's base and the upper
+# arm's shoulder housing stay 17 mm apart by construction. They do not make a state "not free".
+ALWAYS_CLOSE = {frozenset(("base_link", "upper_arm_link"))}
 CELL_BASES = (np.array([-0.4, 0.0, 0.0, 0.0]), np.array([0.4, 0.0, 0.0, math.pi]))
 
 
@@ -148,7 +152,8 @@ def run(arms, bases, samples: int, seed: int, label: str, free_states: int) -> d
         if drawn < samples:
             rows += d
         drawn += 1
-        mesh_min = min(m for _, _, m in d)
+        mesh_min = min(m for (_, _, la, _, lb), (_, _, m) in zip(judge.pairs, d)
+                       if frozenset((la, lb)) not in ALWAYS_CLOSE)
         model_cell = cell.evaluate(np.array([qs]), gradients=False).minimum()
         states.append((mesh_min, model_cell))
         if drawn > 200 * max(samples, free_states):
