@@ -377,7 +377,7 @@ def cmd_bench_exec(args) -> int:
 
     from hw_adapters import zenoh_session
     from planner.problem import load_problem, parse_problem
-    from planner.solver import plan as run_planner
+    from planner.strategy import plan as run_planner
     from .executor import Executor
     from .motion import DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell, executor_link
     from .recording import RunRecorder, new_run_dir

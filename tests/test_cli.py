@@ -221,20 +221,17 @@ def test_bench_exec_prints_its_table(tmp_path):
 
 
 def test_certify_proves_an_unsolvable_instance_and_not_a_solvable_one(tmp_path):
-    """cell_obs instance 4 (seed 0; no planner solved it): arm a1 is proven unable to reach its
-    goal (exit 0, JSON written); the default problem is solvable, so not proven (exit 3); bad
-    input exits 2 with nothing written."""
-    from planner.scenarios import generate_instance
-
-    unsolvable = tmp_path / "cell_obs-0004.toml"
-    unsolvable.write_text(generate_instance("cell_obs", 4).to_toml())
+    """tests/data/penned.toml (no valid motion, by construction): arm a0 is proven unable to
+    reach its goal (exit 0, JSON written); the default problem is solvable, so not proven
+    (exit 3); bad input exits 2 with nothing written."""
+    unsolvable = ROOT / "tests" / "data" / "penned.toml"  # no valid motion, by construction
     verdict = tmp_path / "verdict.json"
-    r = ilqarm("certify", unsolvable, "--json", verdict, cwd=tmp_path, timeout=600)
+    r = ilqarm("certify", unsolvable, "--cells", "64", "--json", verdict, cwd=tmp_path, timeout=600)
     assert r.returncode == 0, (r.stdout, r.stderr)
-    assert "a1: INFEASIBLE (proven)" in r.stdout and "no valid motion exists: arm a1" in r.stdout
+    assert "a0: INFEASIBLE (proven)" in r.stdout and "no valid motion exists: arm a0" in r.stdout
     data = json.loads(verdict.read_text())
-    assert data["infeasible"] is True and data["problem"] == "cell_obs-0004"
-    assert [a["infeasible"] for a in data["arms"]] == [False, True]
+    assert data["infeasible"] is True and data["problem"] == "penned"
+    assert [a["infeasible"] for a in data["arms"]] == [True]
 
     r = ilqarm("certify", CROSS, "--cells", "64", cwd=tmp_path, timeout=600)
     assert r.returncode == 3, (r.stdout, r.stderr)

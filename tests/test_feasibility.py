@@ -6,6 +6,7 @@ certified, and a benchmark instance no planner solves is certified for one arm."
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -140,14 +141,16 @@ def test_solvable_problem_is_not_certified():
     assert [c.infeasible for c in certificates] == [False, False]
 
 
-def test_unsolved_benchmark_instance_is_certified_for_one_arm():
-    """cell_obs instance 4 (seed 0): no planner of the benchmark solved it; its arm a1 alone,
-    without its wrist links 2-3, cannot get from start to goal."""
-    problem = generate_instance("cell_obs", 4)
-    cert = certify_arm(problem, 1, CertificateSettings(cells=256))
-    assert cert.infeasible and cert.arm == "a1"
-    assert cert.kept_capsules[-1] == "wrist_1"
-    assert certify_arm(problem, 0, CertificateSettings(cells=128)).infeasible is False
+def test_a_problem_without_valid_motion_is_certified():
+    """tests/data/penned.toml: an arm under a ceiling between two walls cannot turn from east
+    to west; without its wrist links it cannot either, which is what the proof shows. The
+    same arm without the walls is not certified."""
+    problem = load_problem(ROOT / "tests/data/penned.toml")
+    cert = certify_arm(problem, 0, CertificateSettings(coarse=16, cells=64))
+    assert cert.infeasible and cert.arm == "a0"
+    assert all(not name.startswith(("wrist_1.", "wrist_2.", "wrist_3.")) for name in cert.kept_capsules)
+    open_problem = replace(problem, obstacles=problem.obstacles[:1])  # the ceiling alone
+    assert certify_arm(open_problem, 0, CertificateSettings(coarse=16, cells=64)).infeasible is False
 
 
 def test_settings_are_checked():

@@ -28,19 +28,25 @@ def run(*args) -> subprocess.CompletedProcess:
 
 
 def test_unsolved_instance_is_certified_and_left_out_of_the_rate(tmp_path):
-    # instance 4 (seed 0) is unsolved by both planners, instance 0 solved by one of them
+    # instance 4 is unsolved by both planners, instance 0 solved by one of them; the bench's
+    # instance file for 4 is a problem with no valid motion (tests/data/penned.toml), which
+    # the tool reads instead of generating the instance again
+    instances = tmp_path / "instances" / "cell_obs"
+    instances.mkdir(parents=True)
+    (instances / "cell_obs-0004.toml").write_text(
+        (ROOT / "tests" / "data" / "penned.toml").read_text().replace('name = "penned"', 'name = "cell_obs-0004"'))
     results = tmp_path / "instances.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in [
         record(0, "strategy", True), record(0, "ilq", False),
         record(4, "strategy", False), record(4, "ilq", False)]))
     certs = tmp_path / "certificates.jsonl"
-    r = run("tools/unsolved.py", results, "--certify", "--out", certs)
+    r = run("tools/unsolved.py", results, "--certify", "--cells", "64", "--out", certs)
     assert r.returncode == 0, r.stderr
     assert "1 unsolved instances" in r.stdout
     (line,) = certs.read_text().splitlines()
     cert = json.loads(line)
     assert cert["problem"] == "cell_obs-0004" and cert["infeasible"] is True
-    assert [a["infeasible"] for a in cert["arms"]] == [False, True]
+    assert [a["infeasible"] for a in cert["arms"]] == [True]
 
     r = run("tools/bench_table.py", results, "--certificates", certs)
     assert r.returncode == 0, r.stderr

@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from planner import bench  # noqa: E402
 from planner.feasibility import CertificateSettings, certify_problem  # noqa: E402
+from planner.problem import load_problem  # noqa: E402
 from planner.scenarios import generate_instance  # noqa: E402
 
 
@@ -70,6 +71,15 @@ def shard(text: str) -> tuple[int, int]:
     return k, n
 
 
+def instance(results: Path, scenario: str, index: int, seed: int):
+    """The instance the bench ran: its file beside the results (``ilqarm bench`` writes
+    ``instances/<scenario>/<name>.toml``), else generated again from the scenario and seed."""
+    path = Path(results).parent / "instances" / scenario / f"{scenario}-{index:04d}.toml"
+    if path.is_file():
+        return load_problem(path)
+    return generate_instance(scenario, index, seed=seed)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("results", type=Path, help="a bench's instances.jsonl (or .jsonl.gz)")
@@ -104,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     planners = args.replan.split(",") if args.replan else []
     with args.out.open("w") as out:
         for n, (scenario, index) in enumerate(todo, 1):
-            problem = generate_instance(scenario, index, seed=args.seed)
+            problem = instance(args.results, scenario, index, args.seed)
             if args.certify:
                 t0 = time.perf_counter()
                 certs = certify_problem(problem, settings)
