@@ -5,8 +5,9 @@
 
 The URDF's visual elements (what Rerun and PyBullet draw) use these: UR's and Robotiq's CAD
 meshes, one binary STL per coloured part, placed in the planner's link frames (the flange
-frame for the gripper), decimated (quadric error, ``fast-simplification``) to a fifth of the UR5e's
-triangles and a twenty-fifth of the gripper's (finer STLs) so the repository stays small. ``manifest.toml`` beside them lists every
+frame for the gripper), decimated (quadric error, ``fast-simplification``) to an eighth of the UR5e's
+triangles and a thirtieth of the gripper's (finer STLs), the faces turned outward (some CAD parts are
+wound inside out, and viewers cull back faces) so the repository stays small. ``manifest.toml`` beside them lists every
 part's link (or gripper state), file and colour; the licences are copied next to them.
 Collision geometry does not come from these: it is the fitted capsules.
 """
@@ -27,7 +28,7 @@ from planner import cad  # noqa: E402
 
 UR5E_DIR = ROOT / "configs" / "robots" / "meshes" / "ur5e"
 GRIPPER_DIR = ROOT / "configs" / "tools" / "meshes" / "robotiq_2f85"
-KEEP = {"ur5e": 0.2, "robotiq_2f85": 0.04}  # share of the triangles kept (the gripper's STLs are finer)
+KEEP = {"ur5e": 0.12, "robotiq_2f85": 0.03}  # share of the triangles kept (the gripper's STLs are finer)
 MIN_FACES = 200
 
 
@@ -35,13 +36,19 @@ def decimate(part: cad.MeshPart, keep: float):
     import fast_simplification
     import trimesh
 
-    target = 1.0 - max(keep, min(1.0, MIN_FACES / max(len(part.faces), 1)))
+    # The OBJ files split every vertex per face (one normal each): weld them first, or the
+    # decimation works on a triangle soup and shreds it.
+    mesh = trimesh.Trimesh(part.vertices, part.faces, process=False)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    target = 1.0 - max(keep, min(1.0, MIN_FACES / max(len(mesh.faces), 1)))
     if target <= 0:
-        v, f = part.vertices, part.faces
+        v, f = mesh.vertices, mesh.faces
     else:
-        v, f = fast_simplification.simplify(part.vertices.astype(np.float32),
-                                            part.faces.astype(np.int32), target_reduction=target)
-    return trimesh.Trimesh(np.asarray(v, float), np.asarray(f), process=True)
+        v, f = fast_simplification.simplify(np.asarray(mesh.vertices, np.float32),
+                                            np.asarray(mesh.faces, np.int32), target_reduction=target)
+    out = trimesh.Trimesh(np.asarray(v, float), np.asarray(f), process=True)
+    out.fix_normals()  # some CAD parts are wound inside out; viewers cull back faces
+    return out
 
 
 def _rgba(rgba) -> str:
