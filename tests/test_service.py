@@ -131,7 +131,13 @@ def service(tmp_path_factory):
         raise
     yield proc, client, tmp
     client.close()
-    writers = writer_processes(proc.pid)  # the journal's and the next job's spare
+    # the journal's and the next job's spare; the last job's own writer may still be writing its
+    # files after the reply (under load): give it a bounded moment to finish
+    deadline = time.monotonic() + 10
+    writers = writer_processes(proc.pid)
+    while len(writers) > 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+        writers = writer_processes(proc.pid)
     out = stop_service(proc)  # SIGTERM
     assert proc.returncode == 0, out
     assert len(writers) == 2, (writers, out)
