@@ -62,6 +62,7 @@ class CostEvaluation:
     costs: np.ndarray  # (N,) total cost of every player
     distances: CellDistances
     breakdown: dict[str, np.ndarray] | None = None  # term -> (N,) cost
+    samples: np.ndarray | None = None  # (S, N, 6): the configurations ``distances`` are at
     _quadratize: Callable[[], LQGame] | None = field(default=None, repr=False)
     _game: LQGame | None = field(default=None, repr=False)
 
@@ -184,7 +185,7 @@ class GameCost:
             costs[key] = row
         total = sum(costs.values())
         if not derivatives:
-            return CostEvaluation(total, dist, breakdown=costs)
+            return CostEvaluation(total, dist, breakdown=costs, samples=q_samples)
 
         def quadratize() -> LQGame:
             n = 2 * DOF * N
@@ -202,4 +203,4 @@ class GameCost:
             add_joint_terms(*joint_args, True, np.empty((4, N)), Q, l, R, r)
             return LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
 
-        return CostEvaluation(total, dist, breakdown=costs, _quadratize=quadratize)
+        return CostEvaluation(total, dist, breakdown=costs, samples=q_samples, _quadratize=quadratize)

@@ -167,7 +167,7 @@ class ILQGameSolver:
         o, lim = self.options, self.problem.robot.limits
         q, qd = split_state(X, self.problem.n_arms)
         goal = np.array([a.goal for a in self.problem.arms])
-        return bool(self.validator.knots_clear(ev.distances, q)
+        return bool(self.validator.knots_clear(ev.distances, ev.samples)
                     and np.max(np.abs(q[-1] - goal)) <= o.goal_tolerance
                     and np.max(np.abs(qd[-1])) <= o.rest_tolerance
                     and np.all(np.abs(qd) <= lim.velocity))
@@ -256,7 +256,7 @@ class ILQGameSolver:
                     converged, message = True, "converged"
                     break
             if stationary:
-                sampled_contact = not self.validator.knots_clear(ev.distances, split_state(X, N)[0])
+                sampled_contact = not self.validator.knots_clear(ev.distances, ev.samples)
                 colliding = sampled_contact or (report is not None and not report.collision_free)
                 if colliding and not sampled_contact and self.cost.substeps < o.max_collision_substeps:
                     # The contact falls between the cost's collision samples: sample finer.

@@ -16,5 +16,5 @@ from .problem import Problem
 
 def check_states(problem: Problem) -> Problem:
     """``problem`` with the start/goal warnings attached; ProblemError if either touches."""
-    warnings = check_problem_states(problem)
-    return dataclasses.replace(problem, warnings=tuple(warnings)) if warnings else problem
+    warnings = tuple(check_problem_states(problem))
+    return problem if warnings == problem.warnings else dataclasses.replace(problem, warnings=warnings)

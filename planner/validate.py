@@ -78,7 +78,7 @@ class CellValidator:
         self.cell = cell or CellCollision(problem)
         clearance = problem.clearance if clearance is None else clearance
         self.clearance, self.min_substeps = clearance, min_substeps
-        self.resolution = 2.0 * clearance
+        self.resolution = 2.0 * max(clearance, 0.005)  # sub-step spacing (a 0 clearance needs one too)
         self.screen_distance = 0.5  # m: exact knot distances below this bounding-sphere gap
         self.goal_tolerance, self.rest_tolerance = goal_tolerance, rest_tolerance
         self.arm = arm = problem.robot
