@@ -219,3 +219,21 @@ def test_the_plan_may_be_that_close_only_near_the_start():
     qd = np.concatenate([result.qd, -result.qd[::-1][1:]])
     qdd = np.concatenate([result.qdd, result.qdd[::-1]])
     assert not CellValidator(problem).validate(q, qd, qdd).collision_free
+
+
+def test_plan_command_takes_the_clearance_and_warns(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    close = tmp_path / "close.toml"
+    close.write_text(parse_problem(_close_start_problem()).to_toml())
+    out = tmp_path / "plan.json"
+    r = subprocess.run([sys.executable, "-m", "ilqarm_exec", "plan", close, "--out", out, "--no-record",
+                        "--clearance", "0.008"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "warning:" in r.stderr and "inside the 0.008 m clearance" in r.stderr
+    assert json.loads(out.read_text())["validation"]["relaxed"]
+    r = subprocess.run([sys.executable, "-m", "ilqarm_exec", "plan", close, "--out", out, "--no-record",
+                        "--clearance", "-1"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "clearance" in r.stderr and "Traceback" not in r.stderr
