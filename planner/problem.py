@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from .fields import ProblemError, check_keys as _check_keys, number as _number, vector as _vector
 from .robot import DOF, ArmModel, load_arm_model
-from .tool import Tool, ToolError, parse_tool, tool_to_dict
+from .tool import Tool, parse_tool, tool_to_dict
 
 DEFAULT_DT = 0.1
 DEFAULT_HORIZON = 5.0
@@ -32,14 +33,6 @@ MAX_STEPS = 2000
 MAX_ARMS = 8
 MAX_OBSTACLES = 256
 MAX_BYTES = 1 << 20  # a problem file is a few hundred bytes; refuse anything absurd
-
-
-class ProblemError(ValueError):
-    """A problem that cannot be planned; the message names the field."""
-
-    def __init__(self, field_name: str, message: str):
-        super().__init__(f"{field_name}: {message}")
-        self.field = field_name
 
 
 @dataclass(frozen=True)
@@ -159,37 +152,6 @@ def _toml_str(s: str) -> str:
     return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")  # TOML forbids raw DEL
 
 
-def _number(value: Any, where: str, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ProblemError(where, f"must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ProblemError(where, "must be finite (got NaN or infinity)")
-    if positive and value <= 0:
-        raise ProblemError(where, f"must be positive, got {value}")
-    return value
-
-
-def _vector(value: Any, n: int, where: str) -> np.ndarray:
-    if not isinstance(value, (list, tuple)):
-        raise ProblemError(where, f"must be a list of {n} numbers")
-    if len(value) != n:
-        raise ProblemError(where, f"must have {n} numbers, got {len(value)}")
-    return np.array([_number(v, f"{where}[{i}]") for i, v in enumerate(value)], dtype=float)
-
-
-def _check_keys(table: dict, allowed: set[str], required: set[str], where: str) -> None:
-    if not isinstance(table, dict):
-        raise ProblemError(where, "must be a table")
-    for key in table:
-        if key not in allowed:
-            raise ProblemError(f"{where}.{key}" if where else key,
-                               f"unknown field (allowed: {', '.join(sorted(allowed))})")
-    for key in sorted(required):
-        if key not in table:
-            raise ProblemError(f"{where}.{key}" if where else key, "missing required field")
-
-
 def _parse_obstacle(raw: Any, where: str) -> Obstacle:
     if not isinstance(raw, dict):
         raise ProblemError(where, "must be a table")
@@ -265,12 +227,7 @@ def parse_problem(data: dict[str, Any], default_name: str = "problem",
                         f"{robot.joint_names[j]} = {q[j]:.4f} rad is outside the limits "
                         f"[{limits.position_lower[j]:.4f}, {limits.position_upper[j]:.4f}]")
             states[key] = q
-        tool = None
-        if "tool" in raw:
-            try:
-                tool = parse_tool(raw["tool"], f"{where}.tool")
-            except ToolError as exc:
-                raise ProblemError(exc.field, exc.reason) from None
+        tool = parse_tool(raw["tool"], f"{where}.tool") if "tool" in raw else None
         arms.append(ArmSpec(arm_name, base, states["start"], states["goal"], tool))
     raw_obstacles = data.get("obstacles", [])
     if not isinstance(raw_obstacles, list):

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from .fields import ProblemError, check_keys, number, vector
 from .robot import CONFIG_DIR, DOF, TOOL_LINK, CapsuleSpec
 
 PRESET_DIR = CONFIG_DIR / "tools"
@@ -41,13 +42,9 @@ MAX_PRIMITIVES = 32
 MAX_SIZE = 1.0  # m: no primitive reaches farther than this from the flange
 
 
-class ToolError(ValueError):
-    """A bad tool spec; ``field`` names the offending key relative to the tool table."""
-
-    def __init__(self, field_name: str, message: str):
-        super().__init__(f"{field_name}: {message}" if field_name else message)
-        self.field = field_name
-        self.reason = message
+class ToolError(ProblemError):
+    """A bad tool spec; ``field`` names the offending key (relative to the tool table when it
+    comes from ``load_preset``, the full path from ``parse_tool``)."""
 
 
 @dataclass(frozen=True)
@@ -97,41 +94,14 @@ def _rotation_vector(rv: np.ndarray) -> np.ndarray:
 # --- field checks (errors name the field) -----------------------------------------------
 
 def _number(value: Any, where: str, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ToolError(where, f"must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ToolError(where, "must be finite (got NaN or infinity)")
-    if positive and value <= 0:
-        raise ToolError(where, f"must be positive, got {value}")
-    if abs(value) > MAX_SIZE:
-        raise ToolError(where, f"must be within {MAX_SIZE} m of the flange, got {value}")
-    return value
+    return number(value, where, positive=positive, bound=MAX_SIZE)
 
 
 def _vector(value: Any, n: int, where: str, bound: bool = True) -> np.ndarray:
-    if not isinstance(value, (list, tuple)) or len(value) != n:
-        raise ToolError(where, f"must be a list of {n} numbers")
-    if bound:
-        return np.array([_number(v, f"{where}[{i}]") for i, v in enumerate(value)], dtype=float)
-    out = []
-    for i, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-            raise ToolError(f"{where}[{i}]", "must be a finite number")
-        out.append(float(v))
-    return np.array(out)
+    return vector(value, n, where, bound=MAX_SIZE if bound else None)
 
 
-def _keys(table: Any, allowed: set[str], required: set[str], where: str) -> None:
-    if not isinstance(table, dict):
-        raise ToolError(where, "must be a table")
-    for key in table:
-        if key not in allowed:
-            raise ToolError(f"{where}.{key}" if where else key,
-                            f"unknown field (allowed: {', '.join(sorted(allowed))})")
-    for key in sorted(required):
-        if key not in table:
-            raise ToolError(f"{where}.{key}" if where else key, "missing required field")
+_keys = check_keys
 
 
 def _tcp(value: Any, where: str) -> np.ndarray:

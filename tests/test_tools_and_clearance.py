@@ -16,10 +16,10 @@ import pytest
 
 from planner.collision import CellCollision
 from planner.problem import ProblemError, load_problem, parse_problem
-from planner.robot import DOF, TOOL_LINK, load_arm_model
+from planner.robot import DOF, TOOL_LINK
 from planner.states import check_states
 from planner.strategy import plan
-from planner.tool import ToolError, parse_tool, same_tool, tool_to_dict
+from planner.tool import parse_tool, same_tool, tool_to_dict
 from planner.validate import CellValidator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def test_bad_tool_specs_name_the_field(spec, field):
     with pytest.raises(ProblemError) as exc:
         parse_problem(problem_dict(tools=(spec, None)))
     assert exc.value.field == field, str(exc.value)
-    with pytest.raises(ToolError):
+    with pytest.raises(ProblemError):  # (ToolError is one) from the tool parser alone, too
         parse_tool(spec)
 
 

@@ -32,7 +32,7 @@ from planner import cad  # noqa: E402
 from planner.collision import CellCollision  # noqa: E402
 from planner.plan import Plan  # noqa: E402
 from planner.problem import load_problem  # noqa: E402
-from planner.robot import DOF, TOOL_LINK, base_transform  # noqa: E402
+from planner.robot import TOOL_LINK, base_transform  # noqa: E402
 
 SCREEN = 0.05  # m: capsule distance above which the meshes are not measured
 
