@@ -19,7 +19,7 @@ import numpy as np
 
 from planner.problem import Obstacle, Problem, ProblemError, parse_problem, read_problem_file
 from planner.robot import DOF
-from planner.tool import Tool, ToolError, parse_tool, same_tool, tool_to_dict
+from planner.tool import Tool, parse_tool, same_tool, tool_to_dict
 
 from .protocol import ProtocolError, validate_name
 
@@ -118,7 +118,7 @@ def load_setup(cell_path: str | Path | None = None, problem_path: str | Path | N
             for i, a in enumerate(cell.arms):
                 try:
                     tool = parse_tool(a.tool, f"arms[{i}].tool") if a.tool is not None else None
-                except ToolError as exc:
+                except ProblemError as exc:
                     raise ValueError(f"{cell_path}: {exc}") from None
                 arms_setup.append(ArmSetup(a.name, cell_arms[a.name], tool=tool))
             setup = CellSetup(name, tuple(arms_setup), obstacles, dict(cell.extra))

@@ -187,7 +187,7 @@ def parse_execute_request(payload: bytes, plans: dict[str, Plan]) -> ExecuteRequ
 def problem_in_cell(problem: Problem, cell) -> None:
     """The problem's arms must be the cell's, in its order, on its bases, with its tools
     (RequestError)."""
-    from planner.tool import ToolError, parse_tool, same_tool, tool_to_dict
+    from planner.tool import parse_tool, same_tool, tool_to_dict
 
     names = [a.name for a in cell.arms]
     if [a.name for a in problem.arms] != names:
@@ -198,7 +198,7 @@ def problem_in_cell(problem: Problem, cell) -> None:
                                               f"{list(cell_arm.base)}", f"arms[{i}].base")
         try:
             cell_tool = parse_tool(cell_arm.tool) if getattr(cell_arm, "tool", None) is not None else None
-        except ToolError:
+        except ProblemError:
             cell_tool = None  # the cell file was checked when it was loaded
         if not same_tool(arm.tool, cell_tool):
             raise RequestError("bad_problem", f"tool {tool_to_dict(arm.tool)} is not the cell's "
