@@ -37,6 +37,9 @@ sys.path.insert(0, str(ROOT))
 from planner import cad  # noqa: E402
 
 MARGIN = 0.0005  # m beyond the farthest CAD point a capsule must hold (covers the sampling)
+ROUNDS = 2  # sweeps of the joint refinement over the arm's links
+GENERATIONS = 150  # CMA-ES generations per link and sweep
+CONFIGURATIONS = 500  # random configurations sampled for the pairs' gaps
 UR5E_OUT = ROOT / "configs" / "robots" / "ur5e_capsules.toml"
 GRIPPER_OUT = ROOT / "configs" / "tools" / "robotiq_2f85.toml"
 
@@ -386,17 +389,113 @@ def grow_to_enclose(caps: list[tuple[np.ndarray, np.ndarray, float]], points: Po
     return list(r + MARGIN)
 
 
+class PairSamples:
+    """What the planner's distance queries see: random configurations (every joint uniform over
+    [-pi, pi], like tools/geometry_gap.py, but from its own seed) and, for each, every pair of
+    non-adjacent links (and every moving link and the floor) whose meshes are closer than
+    ``NEAR``, with the meshes' distance (coal on the CAD triangles). The gap of a capsule set is
+    the meshes' distance minus the model's: that is what a fit should make small. It sees what
+    the excess over one link cannot: a capsule end hidden inside the next link may still face
+    the link after that (the base's top and the upper arm's shoulder housing across the
+    shoulder; the forearm's and wrist 2's housing ends across wrist 1)."""
+
+    NEAR = 0.10
+
+    def __init__(self, configurations: int, seed: int = 2024):
+        from planner.kinematics import forward_kinematics
+        from planner.robot import load_arm_model
+
+        arm = load_arm_model()
+        meshes = cad.ur5e_link_meshes()
+        cell = cad.MeshCell(arm, np.eye(4)[None], [meshes])
+        rng = np.random.default_rng(seed)
+        links = cad.UR5E_LINKS
+        poses, rows = [], []  # rows: (configuration, link a, link b (-1: the floor), mesh distance)
+        for k in range(configurations):
+            q = rng.uniform(-np.pi, np.pi, len(links) - 1)
+            P = forward_kinematics(arm, np.eye(4), q).poses[: len(links)]
+            poses.append(P)
+            for a in range(len(links)):
+                for b in range(a + 2, len(links)):
+                    d = cell.distance(0, links[a], P[a], 0, links[b], P[b])
+                    if 0 < d < self.NEAR:
+                        rows.append((k, a, b, d))
+                if a >= 2:  # the base and the shoulder never change their height
+                    d = cell.floor_distance(0, links[a], P[a])
+                    if 0 < d < self.NEAR:
+                        rows.append((k, a, -1, d))
+        self.poses = np.array(poses)
+        self.rows = np.array(rows)
+        self.links = links
+
+    def term(self, link: str, fixed: dict[str, list[tuple[np.ndarray, np.ndarray, float]]]):
+        """A function of ``link``'s capsules (in its frame) giving the gaps of every sampled pair
+        that involves ``link``, the other links' capsules being ``fixed``."""
+        from planner.geometry import capsule_capsule
+
+        i = self.links.index(link)
+        rows = self.rows[(self.rows[:, 1] == i) | (self.rows[:, 2] == i)]
+        conf = rows[:, 0].astype(int)
+        other = np.where(rows[:, 1] == i, rows[:, 2], rows[:, 1]).astype(int)
+        floor = other < 0
+        T = self.poses[conf, i]
+        # the partners' capsules in the world, padded to as many per pair with far-off dummies
+        n = max(len(fixed[l]) for l in self.links if l != link)
+        q0 = np.full((len(rows), n, 3), 1e3)
+        q1, qr = q0.copy(), np.zeros((len(rows), n))
+        for r, o in enumerate(other):
+            if o < 0:
+                continue
+            To = self.poses[conf[r], o]
+            for c, (a, b, rad) in enumerate(fixed[self.links[o]]):
+                q0[r, c], q1[r, c], qr[r, c] = To[:3, :3] @ a + To[:3, 3], To[:3, :3] @ b + To[:3, 3], rad
+        mesh = rows[:, 3]
+
+        def gaps(caps) -> np.ndarray:
+            p0 = np.einsum("kij,cj->kci", T[:, :3, :3], np.array([c[0] for c in caps])) + T[:, None, :3, 3]
+            p1 = np.einsum("kij,cj->kci", T[:, :3, :3], np.array([c[1] for c in caps])) + T[:, None, :3, 3]
+            r = np.array([c[2] for c in caps])
+            d = capsule_capsule(p0[:, :, None], p1[:, :, None], r[None, :, None],
+                                q0[:, None], q1[:, None], qr[:, None])[0]
+            model = d.reshape(len(rows), -1).min(axis=1)
+            low = np.minimum(p0[..., 2], p1[..., 2]) - r
+            model[floor] = low[floor].min(axis=1)
+            return mesh - model
+
+        return gaps
+
+
+def gap_score(gaps: np.ndarray) -> float:
+    """What the fit minimises of the sampled pairs' gaps (m): their mean and a quarter of their
+    90th percentile, like the excess. A negative gap (the model nearer than the meshes: capsules
+    that do not enclose yet) counts by its size, so it is never a gain."""
+    if not len(gaps):
+        return 0.0
+    return float(np.abs(gaps).mean() + 0.25 * np.percentile(gaps, 90))
+
+
 def optimise_link(points: Points, start: list[Fitted], objective: "UnionObjective",
-                  generations: int, seed: int = 0) -> tuple[list[Fitted], dict, dict]:
+                  generations: int, seed: int = 0, gaps: Callable | None = None,
+                  ) -> tuple[list[Fitted], dict, dict]:
     """Move all the link's capsules together (CMA-ES on ends and radii) to the tightest union
-    that still encloses the CAD points, starting from the region fits."""
+    that still encloses the CAD points, starting from ``start``; with ``gaps`` (a
+    ``PairSamples.term``), tight also where it faces the other links."""
     x0 = np.concatenate([np.concatenate([c.p0, c.p1, [c.radius]]) for c in start])
 
     def caps_of(x):
         return [(x[7 * k:7 * k + 3], x[7 * k + 3:7 * k + 6], abs(float(x[7 * k + 6])))
                 for k in range(len(start))]
 
-    x, _ = cmaes(lambda x: objective(caps_of(x)), x0, 0.003, generations, seed)
+    def enclosing(x):  # every candidate holds the cover points: the radii grow to them
+        caps = caps_of(x)
+        return [(a, b, r) for (a, b, _), r in zip(caps, grow_to_enclose(caps, objective.cover))]
+
+    def f(x):
+        caps = enclosing(x)
+        score = objective.excess_score(objective.terms(caps, coverage=False))
+        return score + (gap_score(gaps(caps)) if gaps is not None else 0.0)
+
+    x, _ = cmaes(f, x0, 0.003, generations, seed)
     caps = caps_of(x)
     caps = [(a, b, r) for (a, b, _), r in zip(caps, grow_to_enclose(caps, points))]
     before = objective.terms([(c.p0, c.p1, c.radius) for c in start])
@@ -405,10 +504,15 @@ def optimise_link(points: Points, start: list[Fitted], objective: "UnionObjectiv
             before, after)
 
 
+def thin(points: Points, spacing: float = 0.0025) -> Points:
+    """One point per cube of ``spacing``: what a capsule must hold, to within a fraction of the
+    spacing, at a small part of the cost."""
+    k = np.floor((points - points.min(axis=0)) / spacing).astype(np.int64)
+    return points[np.unique(k, axis=0, return_index=True)[1]]
+
+
 def link_objective(points: Points, hidden: list[RevolvedSolid], seed: int = 0) -> "UnionObjective":
-    rng = np.random.default_rng(seed)
-    cover = points[rng.choice(len(points), min(len(points), 8000), replace=False)]
-    return UnionObjective(LinkSolid(points, hidden), cover, seed=seed)
+    return UnionObjective(LinkSolid(points, hidden), thin(points), seed=seed)
 
 
 def cmaes(f, x0: np.ndarray, sigma0: float, generations: int, seed: int = 0) -> tuple[np.ndarray, float]:
@@ -527,38 +631,71 @@ meshes = "meshes/robotiq_2f85"
     return "\n".join(lines)
 
 
+def report_link(link: str, caps: list[Fitted], terms: dict, gaps: np.ndarray | None) -> None:
+    tail = (f"; sampled pairs' gap median {np.median(gaps) * 1e3:.1f} mm, p90 "
+            f"{np.percentile(gaps, 90) * 1e3:.1f}, max {gaps.max() * 1e3:.1f} ({len(gaps)})"
+            if gaps is not None and len(gaps) else "")
+    print(f"{link}: excess median {terms['median'] * 1e3:.1f} mm, p90 {terms['p90'] * 1e3:.1f}, "
+          f"max {terms['max'] * 1e3:.1f}{tail}", flush=True)
+    for c in caps:
+        print(f"{link:15s} {c.name:18s} r {c.radius * 1e3:5.1f} mm  length "
+              f"{np.linalg.norm(c.p1 - c.p0) * 1e3:5.1f} mm  excess {c.excess * 1e3:4.1f} mm  "
+              f"({c.points} points)")
+
+
+def fit_arm(links: list[str], rounds: int, generations: int, configurations: int
+            ) -> dict[str, list[Fitted]]:
+    """The region fits of every link, then ``rounds`` sweeps over the links moving each link's
+    capsules together (CMA-ES) against its excess and the sampled pairs' gaps, the other links
+    as they stand (block coordinate descent: a link's best depends on its neighbours')."""
+    meshes = cad.ur5e_link_meshes()
+    points, objectives, fitted = {}, {}, {}
+    for link in links:
+        points[link] = surface_points(meshes[link])
+        objectives[link] = link_objective(points[link], neighbour_solids(link))
+        fitted[link] = fit_link(points[link], REGIONS[link], objectives[link])
+    pairs = PairSamples(configurations) if rounds and set(links) == set(REGIONS) else None
+    if rounds and pairs is None:
+        print("the pairs' gaps need every link: refining without them")
+    for r in range(rounds):
+        print(f"-- round {r + 1} of {rounds}", flush=True)
+        for link in links:
+            gaps = None
+            if pairs is not None:
+                gaps = pairs.term(link, {k: [(c.p0, c.p1, c.radius) for c in v] for k, v in fitted.items()})
+            fitted[link] = optimise_link(points[link], fitted[link], objectives[link], generations,
+                                         seed=r, gaps=gaps)[0]
+            caps = [(c.p0, c.p1, c.radius) for c in fitted[link]]
+            report_link(link, fitted[link], objectives[link].terms(caps),
+                        gaps(caps) if gaps is not None else None)
+    if not rounds:
+        for link in links:
+            report_link(link, fitted[link],
+                        objectives[link].terms([(c.p0, c.p1, c.radius) for c in fitted[link]]), None)
+    return fitted
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--links", default=",".join(REGIONS), help="comma-separated UR5e links ('' for none)")
     ap.add_argument("--no-gripper", action="store_true", help="skip the Robotiq 2F-85")
-    ap.add_argument("--generations", type=int, default=0,
-                    help="CMA-ES generations per link moving all its capsules together (0: the region fits)")
+    ap.add_argument("--rounds", type=int, default=ROUNDS,
+                    help="sweeps of the joint refinement over the arm's links (0: the region fits)")
+    ap.add_argument("--generations", type=int, default=GENERATIONS,
+                    help="CMA-ES generations per link and round")
+    ap.add_argument("--configurations", type=int, default=CONFIGURATIONS,
+                    help="random configurations whose near link pairs the refinement keeps tight")
+    ap.add_argument("--gripper-generations", type=int, default=0,
+                    help="CMA-ES generations per gripper state (0: the region fits)")
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    meshes = cad.ur5e_link_meshes()
-    fitted: dict[str, list[Fitted]] = {}
-    for link in filter(None, args.links.split(",")):
-        points = surface_points(meshes[link])
-        objective = link_objective(points, neighbour_solids(link))
-        start = fit_link(points, REGIONS[link], objective)
-        if args.generations:
-            fitted[link], before, after = optimise_link(points, start, objective, args.generations)
-        else:
-            caps = [(c.p0, c.p1, c.radius) for c in start]
-            before = after = objective.terms(caps)
-            fitted[link] = start
-        print(f"{link}: excess median {after['median'] * 1e3:.1f} mm, p90 {after['p90'] * 1e3:.1f}, "
-              f"max {after['max'] * 1e3:.1f} (region fits: median {before['median'] * 1e3:.1f}, "
-              f"p90 {before['p90'] * 1e3:.1f}, max {before['max'] * 1e3:.1f})", flush=True)
-        for c in fitted[link]:
-            print(f"{link:15s} {c.name:18s} r {c.radius * 1e3:5.1f} mm  length "
-                  f"{np.linalg.norm(c.p1 - c.p0) * 1e3:5.1f} mm  excess {c.excess * 1e3:4.1f} mm  "
-                  f"({c.points} points)")
+    links = list(filter(None, args.links.split(",")))
+    fitted = fit_arm(links, args.rounds, args.generations, args.configurations) if links else {}
     if not args.no_write and set(fitted) == set(REGIONS):
         UR5E_OUT.write_text(capsule_toml(UR5E_HEADER, fitted, "link"))
         print(f"wrote {UR5E_OUT}")
     if not args.no_gripper:
-        gripper = fit_gripper(args.generations)
+        gripper = fit_gripper(args.gripper_generations)
         if not args.no_write:
             GRIPPER_OUT.write_text(gripper_toml(gripper))
             print(f"wrote {GRIPPER_OUT}")

@@ -4,9 +4,9 @@
 <robot name="ur5e">
   <link name="base_link">
     <inertial>
-      <origin xyz="-0.0 0.0 0.044" rpy="0 0 0"/>
+      <origin xyz="-0.0 0.0 0.038" rpy="0 0 0"/>
       <mass value="4.0"/>
-      <inertia ixx="0.008059754233333334" ixy="0" ixz="0" iyy="0.008059754233333334" iyz="0" izz="0.0120218018"/>
+      <inertia ixx="0.008886784220187143" ixy="0" ixz="0" iyy="0.008886784220187143" iyz="0" izz="0.012567465799999998"/>
     </inertial>
     <visual name="base_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -19,19 +19,19 @@
       <material name="base_link_visual_1"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="base.base_flange">
-      <origin xyz="-0.00013 8e-05 0.014975" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.07753" length="0.0008699999999999992"/></geometry>
+      <origin xyz="-0.000375 -0.000285 0.022435" rpy="0.0 0.9711923090476444 -2.323419345788269"/>
+      <geometry><capsule radius="0.07927" length="0.0010455142275454697"/></geometry>
     </collision>
     <collision name="base.base_body">
-      <origin xyz="0.0 0.0 0.07306" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.0653" length="0.0"/></geometry>
+      <origin xyz="-8e-05 0.00042500000000000003 0.054005" rpy="0.0 0.0804319549136073 -1.6255361068447773"/>
+      <geometry><capsule radius="0.07137" length="0.009099417563778465"/></geometry>
     </collision>
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="-0.0 -0.019 0.162" rpy="0 0 0"/>
+      <origin xyz="0.001 -0.02 0.16" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.012529389739610063" ixy="0" ixz="0" iyy="0.012529389739610063" iyz="0" izz="0.00873383651125"/>
+      <inertia ixx="0.009571705550183832" ixy="0" ixz="0" iyy="0.009571705550183832" iyz="0" izz="0.008092468480000002"/>
     </inertial>
     <visual name="shoulder_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -49,19 +49,19 @@
       <material name="shoulder_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="shoulder.pan_housing">
-      <origin xyz="-0.000625 -0.001265 0.161575" rpy="0.0 0.0008168799111694642 0.40489178628508454"/>
-      <geometry><capsule radius="0.06201" length="0.093230031105862"/></geometry>
+      <origin xyz="-0.00041 -0.002895 0.15998" rpy="0.0 0.09088190518539789 -1.718956347526728"/>
+      <geometry><capsule radius="0.06478" length="0.06717723498328879"/></geometry>
     </collision>
     <collision name="shoulder.lift_stub">
-      <origin xyz="0.0 -0.03726 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
-      <geometry><capsule radius="0.06815" length="0.004400000000000001"/></geometry>
+      <origin xyz="0.001825 -0.03774 0.160015" rpy="0.0 1.2424842901875746 -1.8001138124190257"/>
+      <geometry><capsule radius="0.0656" length="0.016033708242324987"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.212 -0.0 0.135" rpy="0 0 0"/>
+      <origin xyz="-0.213 -0.0 0.137" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.06367931263930751" ixy="0" ixz="0" iyy="0.06367931263930751" iyz="0" izz="0.0169911133044"/>
+      <inertia ixx="0.06548531713628648" ixy="0" ixz="0" iyy="0.06548531713628648" iyz="0" izz="0.0194834849364"/>
     </inertial>
     <visual name="upper_arm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -84,31 +84,31 @@
       <material name="upper_arm_link_visual_3"><color rgba="0.49 0.678 0.8 1"/></material>
     </visual>
     <collision name="upper_arm.shoulder_housing">
-      <origin xyz="-0.002375 -0.00039499999999999995 0.1345" rpy="0.0 0.022178901121878706 -2.823718048775838"/>
-      <geometry><capsule radius="0.06494" length="0.07357809592534995"/></geometry>
+      <origin xyz="-0.003875 0.00021999999999999998 0.13711" rpy="0.0 0.17608124177730858 3.045294286228596"/>
+      <geometry><capsule radius="0.06954" length="0.05224787172698999"/></geometry>
     </collision>
     <collision name="upper_arm.shoulder_stub">
-      <origin xyz="-0.038185000000000004 -0.000125 0.13769" rpy="0.0 1.5805197770158343 -3.141371659118253"/>
-      <geometry><capsule radius="0.06056" length="0.04525214028087512"/></geometry>
+      <origin xyz="-0.039135 0.0005149999999999999 0.14018" rpy="0.0 1.6585501065561705 -3.1007946163263833"/>
+      <geometry><capsule radius="0.06159" length="0.04700985641330975"/></geometry>
     </collision>
     <collision name="upper_arm.upper_arm_tube">
-      <origin xyz="-0.208515 -0.00017 0.137515" rpy="0.0 1.569308031322904 -3.1415024537974974"/>
-      <geometry><capsule radius="0.04382" length="0.22173024647079612"/></geometry>
+      <origin xyz="-0.21458 -0.0004 0.13756000000000002" rpy="0.0 1.569698333726595 3.1393966648057274"/>
+      <geometry><capsule radius="0.04403" length="0.2185806587967014"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_stub">
-      <origin xyz="-0.38727500000000004 -0.000285 0.137565" rpy="0.0 1.5787076222230327 -3.132722111866478"/>
-      <geometry><capsule radius="0.06123" length="0.04171294643153367"/></geometry>
+      <origin xyz="-0.385855 -0.001385 0.14117000000000002" rpy="0.0 1.4375162655153184 -3.134548806035961"/>
+      <geometry><capsule radius="0.06294" length="0.04153941983225095"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_housing">
-      <origin xyz="-0.42252 0.00011499999999999998 0.12895" rpy="0.0 0.034294660824749384 0.5744655243722533"/>
-      <geometry><capsule radius="0.06399" length="0.08963270441083433"/></geometry>
+      <origin xyz="-0.421275 0.000205 0.127805" rpy="0.0 0.07243756803061151 -0.050744490415467615"/>
+      <geometry><capsule radius="0.06552" length="0.07899716640487807"/></geometry>
     </collision>
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.17 -0.0 0.013" rpy="0 0 0"/>
+      <origin xyz="-0.173 -0.001 0.012" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.02724300262758611" ixy="0" ixz="0" iyy="0.02724300262758611" iyz="0" izz="0.006183570227200001"/>
+      <inertia ixx="0.02610834485049272" ixy="0" ixz="0" iyy="0.02610834485049272" iyz="0" izz="0.0058231449607"/>
     </inertial>
     <visual name="forearm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -131,27 +131,27 @@
       <material name="forearm_link_visual_3"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="forearm.elbow_housing">
-      <origin xyz="-0.00224 -0.001555 0.02222" rpy="0.0 0.012527195470142747 -1.7315590674207306"/>
-      <geometry><capsule radius="0.06592" length="0.02992234783568963"/></geometry>
+      <origin xyz="-0.0077399999999999995 -0.0019649999999999997 0.03297" rpy="0.0 0.5120725667586171 0.19252397231856175"/>
+      <geometry><capsule radius="0.06397" length="0.030399291110155838"/></geometry>
     </collision>
     <collision name="forearm.elbow_stub">
-      <origin xyz="-0.048865000000000006 -0.000425 0.01382" rpy="0.0 1.6178096570297293 -3.12014265672955"/>
-      <geometry><capsule radius="0.05614" length="0.04340793706224704"/></geometry>
+      <origin xyz="-0.055755 -0.0005199999999999998 0.0053349999999999995" rpy="0.0 1.4499269759610343 3.070727939734866"/>
+      <geometry><capsule radius="0.05016" length="0.05349356036010315"/></geometry>
     </collision>
     <collision name="forearm.forearm_tube">
-      <origin xyz="-0.239125 2.9999999999999997e-05 0.006059999999999999" rpy="0.0 1.5683475866207208 3.13890692996316"/>
-      <geometry><capsule radius="0.03974" length="0.2531916722564152"/></geometry>
+      <origin xyz="-0.239795 -5.499999999999998e-05 0.00494" rpy="0.0 1.5732081709148225 -3.137773883713826"/>
+      <geometry><capsule radius="0.04008" length="0.24877253747148215"/></geometry>
     </collision>
     <collision name="forearm.wrist_1_housing">
-      <origin xyz="-0.39053 0.000375 0.011275" rpy="0.0 0.010954767570083068 2.2330118280510853"/>
-      <geometry><capsule radius="0.04179" length="0.06829409784161439"/></geometry>
+      <origin xyz="-0.38983 0.000225 0.003384999999999999" rpy="0.0 0.051705309569532586 -3.005834922357055"/>
+      <geometry><capsule radius="0.04246" length="0.07577126236245507"/></geometry>
     </collision>
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="0.0 -0.001 0.115" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.002 0.114" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.001934539600360545" ixy="0" ixz="0" iyy="0.001934539600360545" iyz="0" izz="0.00121410085"/>
+      <inertia ixx="0.001827999490159469" ixy="0" ixz="0" iyy="0.001827999490159469" iyz="0" izz="0.0013473419125000002"/>
     </inertial>
     <visual name="wrist_1_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -169,19 +169,19 @@
       <material name="wrist_1_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_1.wrist_1_neck">
-      <origin xyz="3e-05 0.0006399999999999999 0.096745" rpy="0.0 0.018715717574401842 1.4827889532671559"/>
-      <geometry><capsule radius="0.0421" length="0.036476388253224856"/></geometry>
+      <origin xyz="-0.000235 -0.00151 0.09498999999999999" rpy="0.0 0.1120919336384507 -1.691673074499004"/>
+      <geometry><capsule radius="0.04243" length="0.03188007057708624"/></geometry>
     </collision>
     <collision name="wrist_1.wrist_2_housing">
-      <origin xyz="0.000395 -0.0034799999999999987 0.132335" rpy="0.0 1.589509895236528 1.5718614511638644"/>
-      <geometry><capsule radius="0.04197" length="0.065731546459824"/></geometry>
+      <origin xyz="6.5e-05 -0.0021950000000000008 0.13232" rpy="0.0 1.6049648492470863 1.5681258684820525"/>
+      <geometry><capsule radius="0.04435" length="0.05620300525772621"/></geometry>
     </collision>
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="0.0 0.001 0.087" rpy="0 0 0"/>
+      <origin xyz="-0.0 0.001 0.09" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.0021289591799334476" ixy="0" ixz="0" iyy="0.0021289591799334476" iyz="0" izz="0.0013080727399999998"/>
+      <inertia ixx="0.002058175475557951" ixy="0" ixz="0" iyy="0.002058175475557951" iyz="0" izz="0.001460394"/>
     </inertial>
     <visual name="wrist_2_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -199,19 +199,19 @@
       <material name="wrist_2_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_2.wrist_2_neck">
-      <origin xyz="0.00017 -0.00131 0.07581" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.04486" length="0.0"/></geometry>
+      <origin xyz="-0.00017 -0.0016200000000000001 0.08199000000000001" rpy="0.0 0.8803724118717371 -1.7324176819779096"/>
+      <geometry><capsule radius="0.0474" length="0.002418098426450007"/></geometry>
     </collision>
     <collision name="wrist_2.wrist_3_housing">
-      <origin xyz="1.9999999999999985e-05 0.00408 0.09779" rpy="0.0 1.5719101929896462 1.5635561302791952"/>
-      <geometry><capsule radius="0.04121" length="0.07182192701396976"/></geometry>
+      <origin xyz="4.5e-05 0.002785000000000001 0.09798499999999999" rpy="0.0 1.5415741247455212 1.5712703352915496"/>
+      <geometry><capsule radius="0.04268" length="0.06331703957071903"/></geometry>
     </collision>
   </link>
   <link name="wrist_3_link">
     <inertial>
-      <origin xyz="-0.0 -0.001 0.072" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.001 0.073" rpy="0 0 0"/>
       <mass value="0.365"/>
-      <inertia ixx="0.0002313895721666667" ixy="0" ixz="0" iyy="0.0002313895721666667" iyz="0" izz="0.0003470843582500001"/>
+      <inertia ixx="0.00022941107886610693" ixy="0" ixz="0" iyy="0.00022941107886610693" iyz="0" izz="0.00033010616425"/>
     </inertial>
     <visual name="wrist_3_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -219,8 +219,8 @@
       <material name="wrist_3_link_visual_0"><color rgba="0.82 0.82 0.82 1"/></material>
     </visual>
     <collision name="wrist_3.flange">
-      <origin xyz="-0.00038 -0.0008 0.07209" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.04361" length="0.0"/></geometry>
+      <origin xyz="-0.000215 -0.000865 0.07321" rpy="0.0 2.1504777809512987 1.4220767659617366"/>
+      <geometry><capsule radius="0.04253" length="0.0034686885129685536"/></geometry>
     </collision>
   </link>
   <link name="flange"/>
