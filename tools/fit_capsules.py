@@ -4,21 +4,44 @@
     python tools/fit_capsules.py            # writes configs/robots/ur5e_capsules.toml and
                                             # configs/tools/robotiq_2f85.toml, prints the excess
     python tools/fit_capsules.py --no-write # print only
+    python tools/fit_capsules.py --no-gripper --rounds 0   # the arm's region fits only
 
 Every capsule owns a region of its link's CAD surface (``REGIONS``: a housing, a tube, a
 bundle lobe of a flat joint cap ...), given by hand because that is where the shape changes,
-and an axis through it. The fit is then automatic: for the region's points in cylindrical
-coordinates (s along the axis, rho from it), a capsule of radius R holds a point when
-rho <= R and s lies within sqrt(R^2 - rho^2) of the segment, which fixes the shortest segment
-for each R; R is chosen (and the axis nudged, by Nelder-Mead) to make the largest excess over
-the region smallest: the radius beyond the farthest point, and at each end that shows (an end
-inside the neighbouring link or another region does not), how far the cap sticks out beyond
-the region's last point. Every region's points -- the CAD vertices and a dense sample of the
-triangles -- are inside its capsule with ``MARGIN`` to spare; tests/test_cad_geometry.py
-proves that the capsules enclose the meshes.
+and an axis through it. The fit is then automatic, in two stages.
+
+Region fits. For the region's points in cylindrical coordinates (s along the axis, rho from
+it), a capsule of radius R holds a point when rho <= R and s lies within sqrt(R^2 - rho^2) of
+the segment, which fixes the shortest segment for each R; R is chosen (and the axis nudged, by
+Nelder-Mead) to make the capsule's excess over the link's voxel solid smallest (``LinkSolid``,
+``UnionObjective.excess_score``: the median and the tail of how far the capsule surface is from
+the solid where it shows; what lies inside the neighbouring links' revolved solids counts a
+tenth). The arm's regions are fitted in order, each where the capsules before it do not hide
+it (a stub's end inside its housing's capsule costs nothing).
+
+Joint refinement (the arm; ``--rounds``, ``--generations``). The excess over one link cannot
+see what the planner's distance queries see: a capsule end hidden inside the next link may
+still face the link after that (the base's top and the upper arm's shoulder housing across the
+shoulder, 17 mm apart whatever the joints; the forearm's and wrist 2's housing ends across
+wrist 1). So ``PairSamples`` draws random configurations (every joint uniform over [-pi, pi],
+its own seed) and keeps every pair of non-adjacent links (and every moving link and the floor)
+whose meshes are closer than 10 cm, with the meshes' distance; the gap of a capsule set is the
+meshes' distance minus the model's. Then, link by link with the other links as they stand
+(block coordinate descent, ``ROUNDS`` sweeps), CMA-ES moves all of the link's capsules together
+(ends and radii) to minimise its excess plus its pairs' gaps (``gap_score``: mean and a
+quarter of the 90th percentile). Every candidate holds a thinned cover of the CAD points (its
+radii grow to it), and the result holds all of them: the CAD vertices and a dense sample of
+the triangles are inside the link's capsules with ``MARGIN`` to spare;
+tests/test_cad_geometry.py proves that the capsules enclose the meshes.
+
+Capsules cannot follow flat or oblique joint caps (the round end sticks out by up to its
+radius) nor a housing about as high as it is wide; where such a face meets another link's,
+the refinement trades the bulge along the axis against the radius.
 
 The numbers are committed; run this again only when the meshes or the regions change, then
-``python tools/gen_ur5e_urdf.py`` and ``python tools/derive_disabled_pairs.py``.
+``python tools/gen_ur5e_urdf.py``, ``python tools/derive_disabled_pairs.py`` and
+``python tools/derive_disabled_pairs.py --tool robotiq_2f85`` (it names the arm's capsules).
+The gripper's file is the region fits (``--gripper-generations 0``).
 """
 
 from __future__ import annotations
@@ -65,8 +88,11 @@ class Region:
 # housing.
 REGIONS: dict[str, list[Region]] = {
     "base_link": [
-        # the flange and the cone above it: one sphere follows the cone within a few mm
-        Region("base_flange", (0, 0, 0.0), (0, 0, 0.02), below=0.06),
+        # the flange disc (r 75.7 mm, 20 mm high), the cone above it (to r 58 at z 75 mm) and
+        # the cylinder on top, whose flat top the upper arm's shoulder housing passes 17 mm
+        # above whatever the joints: its own capsule keeps that rim tight
+        Region("base_flange", (0, 0, 0.0), (0, 0, 0.02), below=0.03),
+        Region("base_cone", (0, 0, 0.035), (0, 0, 0.06)),
         Region("base_body", (0, 0, 0.075), (0, 0, 0.099)),
     ],
     "shoulder_link": [  # the pan housing, and the lift joint's stub out to its mating ring
@@ -165,7 +191,8 @@ def _segment(points_s: np.ndarray, rho: np.ndarray, R: float) -> tuple[float, fl
     return lo, hi
 
 
-def fit_region(points: Points, region: Region, objective: "UnionObjective") -> Fitted:
+def fit_region(points: Points, region: Region, objective: "UnionObjective",
+               before: list[tuple[np.ndarray, np.ndarray, float]] = ()) -> Fitted:
     from scipy.optimize import minimize
 
     o0 = np.asarray(region.p0, float)
@@ -185,8 +212,9 @@ def fit_region(points: Points, region: Region, objective: "UnionObjective") -> F
         lo, hi = _segment(s, rho, R)
         return o + lo * d, o + hi * d, R
 
-    def alone(x):  # this capsule's own excess over the link
-        return objective.excess_score(objective.terms([capsule(x)], coverage=False))
+    def alone(x):  # this capsule's excess over the link where the capsules before do not hide it
+        caps = list(before) + [capsule(x)]
+        return objective.excess_score(objective.terms(caps, coverage=False))
 
     x = np.array([0.0, 0.0, 0.0, 0.0, 0.002])
     steps = np.diag([2e-3, 2e-3, 0.02, 0.02, 0.004])
@@ -252,13 +280,27 @@ def partition(points: Points, regions: list[Region]) -> list[Points]:
     return [points[owner == k] for k in range(len(regions))]
 
 
-def fit_link(points: Points, regions: list[Region], objective: "UnionObjective") -> list[Fitted]:
-    """One capsule per region, each as tight as it can be on its own."""
-    return [fit_region(p, r, objective) for p, r in zip(partition(points, regions), regions)]
+def fit_link(points: Points, regions: list[Region], objective: "UnionObjective",
+             sequential: bool = False) -> list[Fitted]:
+    """One capsule per region, each as tight as it can be on its own, or (``sequential``) in
+    the order given, each where the capsules fitted before it do not hide it (a stub's end
+    inside its housing's capsule costs nothing, so it may be a long capsule, not a ball)."""
+    out: list[Fitted] = []
+    for p, r in zip(partition(points, regions), regions):
+        before = [(c.p0, c.p1, c.radius) for c in out] if sequential else []
+        out.append(fit_region(p, r, objective, before))
+    return out
 
 
 def neighbour_solids(link: str) -> list[RevolvedSolid]:
-    """The revolved solids of the links before and after ``link``, in ``link``'s frame."""
+    """The revolved solids of the links before and after ``link``, in ``link``'s frame.
+
+    Built from the mesh vertices, which are sparse along a housing's wall: most 2 mm slices
+    miss a sector and come out empty, so little counts as hidden. Built from a dense surface
+    sample instead, they hide the housing ends, and the refined arm came out looser (gap
+    median 5.3 -> 5.9 mm for the base's pairs, 6.9 -> 7.7 for the shoulder's): an end inside
+    the next link still faces the link after it. The pair term is what keeps those ends honest;
+    the vertices stay (the gripper's committed fit used them too)."""
     from planner.robot import DOF, load_arm_model
 
     arm = load_arm_model()
@@ -368,10 +410,6 @@ class UnionObjective:
         another body see), a quarter of its 90th percentile (the tail: flat joint caps, which
         capsules cannot follow), and a tenth of the mean excess inside the neighbouring links."""
         return t["median"] + 0.25 * t["p90"] + 0.1 * t["hidden"]
-
-    def __call__(self, caps) -> float:
-        t = self.terms(caps)
-        return self.excess_score(t) + 50.0 * t["uncovered_mean"] + 5.0 * t["uncovered_max"]
 
 
 def grow_to_enclose(caps: list[tuple[np.ndarray, np.ndarray, float]], points: Points) -> list[float]:
@@ -653,7 +691,7 @@ def fit_arm(links: list[str], rounds: int, generations: int, configurations: int
     for link in links:
         points[link] = surface_points(meshes[link])
         objectives[link] = link_objective(points[link], neighbour_solids(link))
-        fitted[link] = fit_link(points[link], REGIONS[link], objectives[link])
+        fitted[link] = fit_link(points[link], REGIONS[link], objectives[link], sequential=True)
     pairs = PairSamples(configurations) if rounds and set(links) == set(REGIONS) else None
     if rounds and pairs is None:
         print("the pairs' gaps need every link: refining without them")

@@ -4,9 +4,9 @@
 <robot name="ur5e">
   <link name="base_link">
     <inertial>
-      <origin xyz="-0.0 0.0 0.038" rpy="0 0 0"/>
+      <origin xyz="0.001 -0.004 0.036" rpy="0 0 0"/>
       <mass value="4.0"/>
-      <inertia ixx="0.008886784220187143" ixy="0" ixz="0" iyy="0.008886784220187143" iyz="0" izz="0.012567465799999998"/>
+      <inertia ixx="0.009838721465324817" ixy="0" ixz="0" iyy="0.009838721465324817" iyz="0" izz="0.0125516168"/>
     </inertial>
     <visual name="base_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -19,19 +19,23 @@
       <material name="base_link_visual_1"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="base.base_flange">
-      <origin xyz="-0.000375 -0.000285 0.022435" rpy="0.0 0.9711923090476444 -2.323419345788269"/>
-      <geometry><capsule radius="0.07927" length="0.0010455142275454697"/></geometry>
+      <origin xyz="-0.00024 -0.00017 0.022155" rpy="0.0 1.6242825600666932 0.6078019961139605"/>
+      <geometry><capsule radius="0.07922" length="0.0005611595138639278"/></geometry>
+    </collision>
+    <collision name="base.base_cone">
+      <origin xyz="0.0025 -0.013659999999999999 0.030774999999999997" rpy="0.0 0.7887980288813164 0.49599540300354683"/>
+      <geometry><capsule radius="0.05913" length="0.024166358848614327"/></geometry>
     </collision>
     <collision name="base.base_body">
-      <origin xyz="-8e-05 0.00042500000000000003 0.054005" rpy="0.0 0.0804319549136073 -1.6255361068447773"/>
-      <geometry><capsule radius="0.07137" length="0.009099417563778465"/></geometry>
+      <origin xyz="0.000235 0.00039 0.056535" rpy="0.0 2.887506484670408 0.8465463260467495"/>
+      <geometry><capsule radius="0.07136" length="0.004143018223469455"/></geometry>
     </collision>
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="0.001 -0.02 0.16" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.016 0.162" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.009571705550183832" ixy="0" ixz="0" iyy="0.009571705550183832" iyz="0" izz="0.008092468480000002"/>
+      <inertia ixx="0.00995346056242006" ixy="0" ixz="0" iyy="0.00995346056242006" iyz="0" izz="0.0095920852402"/>
     </inertial>
     <visual name="shoulder_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -49,19 +53,19 @@
       <material name="shoulder_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="shoulder.pan_housing">
-      <origin xyz="-0.00041 -0.002895 0.15998" rpy="0.0 0.09088190518539789 -1.718956347526728"/>
-      <geometry><capsule radius="0.06478" length="0.06717723498328879"/></geometry>
+      <origin xyz="4e-05 -0.00366 0.159725" rpy="0.0 0.1312270828500396 -1.573484492362784"/>
+      <geometry><capsule radius="0.06712" length="0.05685886826168808"/></geometry>
     </collision>
     <collision name="shoulder.lift_stub">
-      <origin xyz="0.001825 -0.03774 0.160015" rpy="0.0 1.2424842901875746 -1.8001138124190257"/>
-      <geometry><capsule radius="0.0656" length="0.016033708242324987"/></geometry>
+      <origin xyz="-0.00013 -0.028645 0.163485" rpy="0.0 1.76657670480077 -1.544619024795438"/>
+      <geometry><capsule radius="0.07142" length="0.010126865260286621"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.213 -0.0 0.137" rpy="0 0 0"/>
+      <origin xyz="-0.212 -0.0 0.134" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.06548531713628648" ixy="0" ixz="0" iyy="0.06548531713628648" iyz="0" izz="0.0194834849364"/>
+      <inertia ixx="0.06135424363232234" ixy="0" ixz="0" iyy="0.06135424363232234" iyz="0" izz="0.020104748678399995"/>
     </inertial>
     <visual name="upper_arm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -84,31 +88,31 @@
       <material name="upper_arm_link_visual_3"><color rgba="0.49 0.678 0.8 1"/></material>
     </visual>
     <collision name="upper_arm.shoulder_housing">
-      <origin xyz="-0.003875 0.00021999999999999998 0.13711" rpy="0.0 0.17608124177730858 3.045294286228596"/>
-      <geometry><capsule radius="0.06954" length="0.05224787172698999"/></geometry>
+      <origin xyz="-0.00393 0.000705 0.135995" rpy="0.0 0.20170375038601443 2.986189200961282"/>
+      <geometry><capsule radius="0.07064" length="0.04547186602724809"/></geometry>
     </collision>
     <collision name="upper_arm.shoulder_stub">
-      <origin xyz="-0.039135 0.0005149999999999999 0.14018" rpy="0.0 1.6585501065561705 -3.1007946163263833"/>
-      <geometry><capsule radius="0.06159" length="0.04700985641330975"/></geometry>
+      <origin xyz="-0.03663 0.000615 0.135565" rpy="0.0 1.4576051617623906 -3.120682240245043"/>
+      <geometry><capsule radius="0.06141" length="0.04187707964985142"/></geometry>
     </collision>
     <collision name="upper_arm.upper_arm_tube">
-      <origin xyz="-0.21458 -0.0004 0.13756000000000002" rpy="0.0 1.569698333726595 3.1393966648057274"/>
-      <geometry><capsule radius="0.04403" length="0.2185806587967014"/></geometry>
+      <origin xyz="-0.21373 -0.000535 0.137305" rpy="0.0 1.576190894916617 -3.139308442943541"/>
+      <geometry><capsule radius="0.04507" length="0.20576353078230358"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_stub">
-      <origin xyz="-0.385855 -0.001385 0.14117000000000002" rpy="0.0 1.4375162655153184 -3.134548806035961"/>
-      <geometry><capsule radius="0.06294" length="0.04153941983225095"/></geometry>
+      <origin xyz="-0.383205 -0.00116 0.13501" rpy="0.0 1.8206159913250413 -3.1291079335787786"/>
+      <geometry><capsule radius="0.06389" length="0.026453183173296917"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_housing">
-      <origin xyz="-0.421275 0.000205 0.127805" rpy="0.0 0.07243756803061151 -0.050744490415467615"/>
-      <geometry><capsule radius="0.06552" length="0.07899716640487807"/></geometry>
+      <origin xyz="-0.421265 0.000255 0.12822" rpy="0.0 0.09454820448083037 0.0706174698233267"/>
+      <geometry><capsule radius="0.06596" length="0.07656195269192134"/></geometry>
     </collision>
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.173 -0.001 0.012" rpy="0 0 0"/>
+      <origin xyz="-0.176 -0.0 0.016" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.02610834485049272" ixy="0" ixz="0" iyy="0.02610834485049272" iyz="0" izz="0.0058231449607"/>
+      <inertia ixx="0.023488605110713684" ixy="0" ixz="0" iyy="0.023488605110713684" iyz="0" izz="0.005633552267200001"/>
     </inertial>
     <visual name="forearm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -131,27 +135,27 @@
       <material name="forearm_link_visual_3"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="forearm.elbow_housing">
-      <origin xyz="-0.0077399999999999995 -0.0019649999999999997 0.03297" rpy="0.0 0.5120725667586171 0.19252397231856175"/>
-      <geometry><capsule radius="0.06397" length="0.030399291110155838"/></geometry>
+      <origin xyz="-0.005724999999999999 0.0012249999999999997 0.04103" rpy="0.0 0.41332999812137317 -0.8491702669933815"/>
+      <geometry><capsule radius="0.06292" length="0.025966697903276034"/></geometry>
     </collision>
     <collision name="forearm.elbow_stub">
-      <origin xyz="-0.055755 -0.0005199999999999998 0.0053349999999999995" rpy="0.0 1.4499269759610343 3.070727939734866"/>
-      <geometry><capsule radius="0.05016" length="0.05349356036010315"/></geometry>
+      <origin xyz="-0.0591 -0.0009199999999999998 0.0072250000000000005" rpy="0.0 1.5325424011405493 3.0311312548677027"/>
+      <geometry><capsule radius="0.05136" length="0.06772198535187816"/></geometry>
     </collision>
     <collision name="forearm.forearm_tube">
-      <origin xyz="-0.239795 -5.499999999999998e-05 0.00494" rpy="0.0 1.5732081709148225 -3.137773883713826"/>
-      <geometry><capsule radius="0.04008" length="0.24877253747148215"/></geometry>
+      <origin xyz="-0.24651499999999998 -0.00048 0.00557" rpy="0.0 1.5731207945505008 3.1389238122658223"/>
+      <geometry><capsule radius="0.03943" length="0.23231145494787808"/></geometry>
     </collision>
     <collision name="forearm.wrist_1_housing">
-      <origin xyz="-0.38983 0.000225 0.003384999999999999" rpy="0.0 0.051705309569532586 -3.005834922357055"/>
-      <geometry><capsule radius="0.04246" length="0.07577126236245507"/></geometry>
+      <origin xyz="-0.39105500000000004 0.00013 0.008714999999999999" rpy="0.0 0.021739561737427266 -2.9513296404032663"/>
+      <geometry><capsule radius="0.04284" length="0.06324494446198842"/></geometry>
     </collision>
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="-0.0 -0.002 0.114" rpy="0 0 0"/>
+      <origin xyz="0.001 -0.001 0.112" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.001827999490159469" ixy="0" ixz="0" iyy="0.001827999490159469" iyz="0" izz="0.0013473419125000002"/>
+      <inertia ixx="0.0017828067171775312" ixy="0" ixz="0" iyy="0.0017828067171775312" iyz="0" izz="0.0014582962260000004"/>
     </inertial>
     <visual name="wrist_1_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -169,19 +173,19 @@
       <material name="wrist_1_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_1.wrist_1_neck">
-      <origin xyz="-0.000235 -0.00151 0.09498999999999999" rpy="0.0 0.1120919336384507 -1.691673074499004"/>
-      <geometry><capsule radius="0.04243" length="0.03188007057708624"/></geometry>
+      <origin xyz="0.001385 0.0008550000000000001 0.09209" rpy="0.0 0.14457218615656486 0.433527595931121"/>
+      <geometry><capsule radius="0.04351" length="0.021645817147892578"/></geometry>
     </collision>
     <collision name="wrist_1.wrist_2_housing">
-      <origin xyz="6.5e-05 -0.0021950000000000008 0.13232" rpy="0.0 1.6049648492470863 1.5681258684820525"/>
-      <geometry><capsule radius="0.04435" length="0.05620300525772621"/></geometry>
+      <origin xyz="7.500000000000001e-05 -0.0022900000000000004 0.132195" rpy="0.0 1.6146732659100345 1.5673881603598074"/>
+      <geometry><capsule radius="0.04614" length="0.049928342652245127"/></geometry>
     </collision>
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="-0.0 0.001 0.09" rpy="0 0 0"/>
+      <origin xyz="-0.001 0.002 0.091" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.002058175475557951" ixy="0" ixz="0" iyy="0.002058175475557951" iyz="0" izz="0.001460394"/>
+      <inertia ixx="0.0019811272713936867" ixy="0" ixz="0" iyy="0.0019811272713936867" iyz="0" izz="0.00139701224"/>
     </inertial>
     <visual name="wrist_2_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -199,19 +203,19 @@
       <material name="wrist_2_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_2.wrist_2_neck">
-      <origin xyz="-0.00017 -0.0016200000000000001 0.08199000000000001" rpy="0.0 0.8803724118717371 -1.7324176819779096"/>
-      <geometry><capsule radius="0.0474" length="0.002418098426450007"/></geometry>
+      <origin xyz="-0.001185 0.002215 0.083765" rpy="0.0 2.5092996592812957 -1.1846836348586705"/>
+      <geometry><capsule radius="0.04636" length="0.010648657192341203"/></geometry>
     </collision>
     <collision name="wrist_2.wrist_3_housing">
-      <origin xyz="4.5e-05 0.002785000000000001 0.09798499999999999" rpy="0.0 1.5415741247455212 1.5712703352915496"/>
-      <geometry><capsule radius="0.04268" length="0.06331703957071903"/></geometry>
+      <origin xyz="1e-05 0.00272 0.097995" rpy="0.0 1.5398865989210193 1.5711167369088919"/>
+      <geometry><capsule radius="0.04289" length="0.06244983346655138"/></geometry>
     </collision>
   </link>
   <link name="wrist_3_link">
     <inertial>
       <origin xyz="-0.0 -0.001 0.073" rpy="0 0 0"/>
       <mass value="0.365"/>
-      <inertia ixx="0.00022941107886610693" ixy="0" ixz="0" iyy="0.00022941107886610693" iyz="0" izz="0.00033010616425"/>
+      <inertia ixx="0.00022942565931373347" ixy="0" ixz="0" iyy="0.00022942565931373347" iyz="0" izz="0.00032948551825"/>
     </inertial>
     <visual name="wrist_3_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -219,8 +223,8 @@
       <material name="wrist_3_link_visual_0"><color rgba="0.82 0.82 0.82 1"/></material>
     </visual>
     <collision name="wrist_3.flange">
-      <origin xyz="-0.000215 -0.000865 0.07321" rpy="0.0 2.1504777809512987 1.4220767659617366"/>
-      <geometry><capsule radius="0.04253" length="0.0034686885129685536"/></geometry>
+      <origin xyz="-0.00031 -0.0008750000000000001 0.07322000000000001" rpy="0.0 2.1552899667593985 1.3506921468866988"/>
+      <geometry><capsule radius="0.04249" length="0.0036246517074058236"/></geometry>
     </collision>
   </link>
   <link name="flange"/>
