@@ -4,9 +4,9 @@
 <robot name="ur5e">
   <link name="base_link">
     <inertial>
-      <origin xyz="-0.0 0.0 0.044" rpy="0 0 0"/>
+      <origin xyz="0.001 -0.004 0.036" rpy="0 0 0"/>
       <mass value="4.0"/>
-      <inertia ixx="0.008059754233333334" ixy="0" ixz="0" iyy="0.008059754233333334" iyz="0" izz="0.0120218018"/>
+      <inertia ixx="0.009838721465324817" ixy="0" ixz="0" iyy="0.009838721465324817" iyz="0" izz="0.0125516168"/>
     </inertial>
     <visual name="base_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -19,19 +19,23 @@
       <material name="base_link_visual_1"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="base.base_flange">
-      <origin xyz="-0.00013 8e-05 0.014975" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.07753" length="0.0008699999999999992"/></geometry>
+      <origin xyz="-0.00024 -0.00017 0.022155" rpy="0.0 1.6242825600666932 0.6078019961139605"/>
+      <geometry><capsule radius="0.07922" length="0.0005611595138639278"/></geometry>
+    </collision>
+    <collision name="base.base_cone">
+      <origin xyz="0.0025 -0.013659999999999999 0.030774999999999997" rpy="0.0 0.7887980288813164 0.49599540300354683"/>
+      <geometry><capsule radius="0.05913" length="0.024166358848614327"/></geometry>
     </collision>
     <collision name="base.base_body">
-      <origin xyz="0.0 0.0 0.07306" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.0653" length="0.0"/></geometry>
+      <origin xyz="0.000235 0.00039 0.056535" rpy="0.0 2.887506484670408 0.8465463260467495"/>
+      <geometry><capsule radius="0.07136" length="0.004143018223469455"/></geometry>
     </collision>
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="-0.0 -0.019 0.162" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.016 0.162" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.012529389739610063" ixy="0" ixz="0" iyy="0.012529389739610063" iyz="0" izz="0.00873383651125"/>
+      <inertia ixx="0.00995346056242006" ixy="0" ixz="0" iyy="0.00995346056242006" iyz="0" izz="0.0095920852402"/>
     </inertial>
     <visual name="shoulder_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -49,19 +53,19 @@
       <material name="shoulder_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="shoulder.pan_housing">
-      <origin xyz="-0.000625 -0.001265 0.161575" rpy="0.0 0.0008168799111694642 0.40489178628508454"/>
-      <geometry><capsule radius="0.06201" length="0.093230031105862"/></geometry>
+      <origin xyz="4e-05 -0.00366 0.159725" rpy="0.0 0.1312270828500396 -1.573484492362784"/>
+      <geometry><capsule radius="0.06712" length="0.05685886826168808"/></geometry>
     </collision>
     <collision name="shoulder.lift_stub">
-      <origin xyz="0.0 -0.03726 0.1625" rpy="0.0 1.5707963267948966 -1.5707963267948966"/>
-      <geometry><capsule radius="0.06815" length="0.004400000000000001"/></geometry>
+      <origin xyz="-0.00013 -0.028645 0.163485" rpy="0.0 1.76657670480077 -1.544619024795438"/>
+      <geometry><capsule radius="0.07142" length="0.010126865260286621"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.212 -0.0 0.135" rpy="0 0 0"/>
+      <origin xyz="-0.212 -0.0 0.134" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.06367931263930751" ixy="0" ixz="0" iyy="0.06367931263930751" iyz="0" izz="0.0169911133044"/>
+      <inertia ixx="0.06135424363232234" ixy="0" ixz="0" iyy="0.06135424363232234" iyz="0" izz="0.020104748678399995"/>
     </inertial>
     <visual name="upper_arm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -84,31 +88,31 @@
       <material name="upper_arm_link_visual_3"><color rgba="0.49 0.678 0.8 1"/></material>
     </visual>
     <collision name="upper_arm.shoulder_housing">
-      <origin xyz="-0.002375 -0.00039499999999999995 0.1345" rpy="0.0 0.022178901121878706 -2.823718048775838"/>
-      <geometry><capsule radius="0.06494" length="0.07357809592534995"/></geometry>
+      <origin xyz="-0.00393 0.000705 0.135995" rpy="0.0 0.20170375038601443 2.986189200961282"/>
+      <geometry><capsule radius="0.07064" length="0.04547186602724809"/></geometry>
     </collision>
     <collision name="upper_arm.shoulder_stub">
-      <origin xyz="-0.038185000000000004 -0.000125 0.13769" rpy="0.0 1.5805197770158343 -3.141371659118253"/>
-      <geometry><capsule radius="0.06056" length="0.04525214028087512"/></geometry>
+      <origin xyz="-0.03663 0.000615 0.135565" rpy="0.0 1.4576051617623906 -3.120682240245043"/>
+      <geometry><capsule radius="0.06141" length="0.04187707964985142"/></geometry>
     </collision>
     <collision name="upper_arm.upper_arm_tube">
-      <origin xyz="-0.208515 -0.00017 0.137515" rpy="0.0 1.569308031322904 -3.1415024537974974"/>
-      <geometry><capsule radius="0.04382" length="0.22173024647079612"/></geometry>
+      <origin xyz="-0.21373 -0.000535 0.137305" rpy="0.0 1.576190894916617 -3.139308442943541"/>
+      <geometry><capsule radius="0.04507" length="0.20576353078230358"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_stub">
-      <origin xyz="-0.38727500000000004 -0.000285 0.137565" rpy="0.0 1.5787076222230327 -3.132722111866478"/>
-      <geometry><capsule radius="0.06123" length="0.04171294643153367"/></geometry>
+      <origin xyz="-0.383205 -0.00116 0.13501" rpy="0.0 1.8206159913250413 -3.1291079335787786"/>
+      <geometry><capsule radius="0.06389" length="0.026453183173296917"/></geometry>
     </collision>
     <collision name="upper_arm.elbow_housing">
-      <origin xyz="-0.42252 0.00011499999999999998 0.12895" rpy="0.0 0.034294660824749384 0.5744655243722533"/>
-      <geometry><capsule radius="0.06399" length="0.08963270441083433"/></geometry>
+      <origin xyz="-0.421265 0.000255 0.12822" rpy="0.0 0.09454820448083037 0.0706174698233267"/>
+      <geometry><capsule radius="0.06596" length="0.07656195269192134"/></geometry>
     </collision>
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.17 -0.0 0.013" rpy="0 0 0"/>
+      <origin xyz="-0.176 -0.0 0.016" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.02724300262758611" ixy="0" ixz="0" iyy="0.02724300262758611" iyz="0" izz="0.006183570227200001"/>
+      <inertia ixx="0.023488605110713684" ixy="0" ixz="0" iyy="0.023488605110713684" iyz="0" izz="0.005633552267200001"/>
     </inertial>
     <visual name="forearm_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -131,27 +135,27 @@
       <material name="forearm_link_visual_3"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="forearm.elbow_housing">
-      <origin xyz="-0.00224 -0.001555 0.02222" rpy="0.0 0.012527195470142747 -1.7315590674207306"/>
-      <geometry><capsule radius="0.06592" length="0.02992234783568963"/></geometry>
+      <origin xyz="-0.005724999999999999 0.0012249999999999997 0.04103" rpy="0.0 0.41332999812137317 -0.8491702669933815"/>
+      <geometry><capsule radius="0.06292" length="0.025966697903276034"/></geometry>
     </collision>
     <collision name="forearm.elbow_stub">
-      <origin xyz="-0.048865000000000006 -0.000425 0.01382" rpy="0.0 1.6178096570297293 -3.12014265672955"/>
-      <geometry><capsule radius="0.05614" length="0.04340793706224704"/></geometry>
+      <origin xyz="-0.0591 -0.0009199999999999998 0.0072250000000000005" rpy="0.0 1.5325424011405493 3.0311312548677027"/>
+      <geometry><capsule radius="0.05136" length="0.06772198535187816"/></geometry>
     </collision>
     <collision name="forearm.forearm_tube">
-      <origin xyz="-0.239125 2.9999999999999997e-05 0.006059999999999999" rpy="0.0 1.5683475866207208 3.13890692996316"/>
-      <geometry><capsule radius="0.03974" length="0.2531916722564152"/></geometry>
+      <origin xyz="-0.24651499999999998 -0.00048 0.00557" rpy="0.0 1.5731207945505008 3.1389238122658223"/>
+      <geometry><capsule radius="0.03943" length="0.23231145494787808"/></geometry>
     </collision>
     <collision name="forearm.wrist_1_housing">
-      <origin xyz="-0.39053 0.000375 0.011275" rpy="0.0 0.010954767570083068 2.2330118280510853"/>
-      <geometry><capsule radius="0.04179" length="0.06829409784161439"/></geometry>
+      <origin xyz="-0.39105500000000004 0.00013 0.008714999999999999" rpy="0.0 0.021739561737427266 -2.9513296404032663"/>
+      <geometry><capsule radius="0.04284" length="0.06324494446198842"/></geometry>
     </collision>
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="0.0 -0.001 0.115" rpy="0 0 0"/>
+      <origin xyz="0.001 -0.001 0.112" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.001934539600360545" ixy="0" ixz="0" iyy="0.001934539600360545" iyz="0" izz="0.00121410085"/>
+      <inertia ixx="0.0017828067171775312" ixy="0" ixz="0" iyy="0.0017828067171775312" iyz="0" izz="0.0014582962260000004"/>
     </inertial>
     <visual name="wrist_1_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -169,19 +173,19 @@
       <material name="wrist_1_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_1.wrist_1_neck">
-      <origin xyz="3e-05 0.0006399999999999999 0.096745" rpy="0.0 0.018715717574401842 1.4827889532671559"/>
-      <geometry><capsule radius="0.0421" length="0.036476388253224856"/></geometry>
+      <origin xyz="0.001385 0.0008550000000000001 0.09209" rpy="0.0 0.14457218615656486 0.433527595931121"/>
+      <geometry><capsule radius="0.04351" length="0.021645817147892578"/></geometry>
     </collision>
     <collision name="wrist_1.wrist_2_housing">
-      <origin xyz="0.000395 -0.0034799999999999987 0.132335" rpy="0.0 1.589509895236528 1.5718614511638644"/>
-      <geometry><capsule radius="0.04197" length="0.065731546459824"/></geometry>
+      <origin xyz="7.500000000000001e-05 -0.0022900000000000004 0.132195" rpy="0.0 1.6146732659100345 1.5673881603598074"/>
+      <geometry><capsule radius="0.04614" length="0.049928342652245127"/></geometry>
     </collision>
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="0.0 0.001 0.087" rpy="0 0 0"/>
+      <origin xyz="-0.001 0.002 0.091" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.0021289591799334476" ixy="0" ixz="0" iyy="0.0021289591799334476" iyz="0" izz="0.0013080727399999998"/>
+      <inertia ixx="0.0019811272713936867" ixy="0" ixz="0" iyy="0.0019811272713936867" iyz="0" izz="0.00139701224"/>
     </inertial>
     <visual name="wrist_2_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -199,19 +203,19 @@
       <material name="wrist_2_link_visual_2"><color rgba="0.278 0.278 0.278 1"/></material>
     </visual>
     <collision name="wrist_2.wrist_2_neck">
-      <origin xyz="0.00017 -0.00131 0.07581" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.04486" length="0.0"/></geometry>
+      <origin xyz="-0.001185 0.002215 0.083765" rpy="0.0 2.5092996592812957 -1.1846836348586705"/>
+      <geometry><capsule radius="0.04636" length="0.010648657192341203"/></geometry>
     </collision>
     <collision name="wrist_2.wrist_3_housing">
-      <origin xyz="1.9999999999999985e-05 0.00408 0.09779" rpy="0.0 1.5719101929896462 1.5635561302791952"/>
-      <geometry><capsule radius="0.04121" length="0.07182192701396976"/></geometry>
+      <origin xyz="1e-05 0.00272 0.097995" rpy="0.0 1.5398865989210193 1.5711167369088919"/>
+      <geometry><capsule radius="0.04289" length="0.06244983346655138"/></geometry>
     </collision>
   </link>
   <link name="wrist_3_link">
     <inertial>
-      <origin xyz="-0.0 -0.001 0.072" rpy="0 0 0"/>
+      <origin xyz="-0.0 -0.001 0.073" rpy="0 0 0"/>
       <mass value="0.365"/>
-      <inertia ixx="0.0002313895721666667" ixy="0" ixz="0" iyy="0.0002313895721666667" iyz="0" izz="0.0003470843582500001"/>
+      <inertia ixx="0.00022942565931373347" ixy="0" ixz="0" iyy="0.00022942565931373347" iyz="0" izz="0.00032948551825"/>
     </inertial>
     <visual name="wrist_3_link_visual_0">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -219,8 +223,8 @@
       <material name="wrist_3_link_visual_0"><color rgba="0.82 0.82 0.82 1"/></material>
     </visual>
     <collision name="wrist_3.flange">
-      <origin xyz="-0.00038 -0.0008 0.07209" rpy="0.0 0.0 0.0"/>
-      <geometry><capsule radius="0.04361" length="0.0"/></geometry>
+      <origin xyz="-0.00031 -0.0008750000000000001 0.07322000000000001" rpy="0.0 2.1552899667593985 1.3506921468866988"/>
+      <geometry><capsule radius="0.04249" length="0.0036246517074058236"/></geometry>
     </collision>
   </link>
   <link name="flange"/>
