@@ -147,10 +147,8 @@ class _Mjcf:
             attrs = self._attrs("geom", g, g.get("class", cls))
             if attrs.get("type", "sphere") != "mesh" or "mesh" not in attrs:
                 continue
-            if attrs.get("contype") == "0" and attrs.get("group") not in ("2", None):
-                continue
             if g.get("class") == "collision" or attrs.get("group") == "3":
-                continue  # the collision copies of the same meshes
+                continue  # the collision copies of the same meshes (the visual ones are group 2)
             pose = _pose(_floats(attrs.get("pos"), "0 0 0"), _quat_matrix(_floats(attrs.get("quat"), "1 0 0 0")))
             geoms.append(_Geom(attrs["mesh"], attrs.get("material"), pose))
         children = tuple(self._body(b, cls) for b in node.findall("body"))
@@ -380,7 +378,6 @@ class MeshCell:
                 bvh.endModel()
                 models[link] = bvh
             self._models.append(models)
-        self._joint = {frame.name: int(frame.parentJoint) for frame in arm.pin_model.frames}
         self._req = coal.DistanceRequest()
         self._res = coal.DistanceResult()
         self._coal = coal
