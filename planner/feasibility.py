@@ -115,7 +115,7 @@ def displacement_bounds(arm: ArmModel) -> np.ndarray:
 
 def _occupied_in_base_frame(arm: ArmModel) -> list[dict]:
     """What one arm occupies in every configuration, in its base frame (problem-file obstacle
-    dicts): for each base capsule with a vertical axis, the cylinder inside it; for each capsule
+    dicts): for each base capsule with an upright axis, the vertical cylinder inside it; for each capsule
     turned by the pan joint only, the ball around the point of the pan axis nearest its axis
     segment, of the capsule's radius less that distance (every rotation of the capsule contains
     it: a point of the ball is within the radius of the segment point at that distance)."""
@@ -123,10 +123,16 @@ def _occupied_in_base_frame(arm: ArmModel) -> list[dict]:
     placement = arm.joint_placements[0]  # frame 1 turns about its z axis through this origin
     origin, axis_z = placement[:3, 3], placement[:3, 2]
     for cap in arm.capsules:
-        if cap.joint == 0 and np.allclose(cap.p0[:2], cap.p1[:2]) and cap.length > 0:
+        if cap.joint == 0 and abs(cap.p1[2] - cap.p0[2]) > 1e-6:
+            # the vertical cylinder about the axis' mean xy, as long as the axis' z range and
+            # as wide as the radius less the axis' horizontal deviation from it: at every height
+            # its points are within the radius of the axis point at that height
             lo, hi = sorted((cap.p0[2], cap.p1[2]))
-            out.append({"type": "cylinder", "center": np.array([*cap.p0[:2], (lo + hi) / 2]),
-                        "radius": float(cap.radius), "length": float(hi - lo)})
+            xy = (cap.p0[:2] + cap.p1[:2]) / 2
+            radius = cap.radius - float(np.linalg.norm(cap.p1[:2] - cap.p0[:2])) / 2
+            if radius > 0:
+                out.append({"type": "cylinder", "center": np.array([*xy, (lo + hi) / 2]),
+                            "radius": float(radius), "length": float(hi - lo)})
         elif cap.joint == 1:
             a, b = (placement[:3, :3] @ p + origin for p in (cap.p0, cap.p1))
             seg = a[None] + np.linspace(0.0, 1.0, 201)[:, None] * (b - a)[None]

@@ -336,7 +336,7 @@ def test_frozen_node_is_noticed_after_the_lease_and_problem_start(executor):
     proc = start_node(ex.port, "--arms", "a0", "--problem", "configs/problems/dual_ur5e_cross.toml")
     try:
         wait_for(lambda: ex.is_alive("a0") and "a0" in ex.states, 30, "a0 token and state")
-        start = np.array([2.342, -1.6, 1.6, -1.571, -1.571, 0.0])  # the problem's start state
+        start = np.array([2.342, -1.9, 1.9, -1.571, -1.571, 0.0])  # the problem's start state
         assert np.max(np.abs(np.array(ex.states["a0"].q) - start)) < 1e-4
         t_stop = time.monotonic_ns()
         proc.send_signal(signal.SIGSTOP)  # frozen: the TCP link stays open, only the lease tells

@@ -87,9 +87,10 @@ def test_world_is_built(dual):
         import pybullet as p
 
         body = dual.adapter(name).body
-        pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=dual.client)  # of the COM
-        com = p.getDynamicsInfo(body, -1, physicsClientId=dual.client)[3]
-        assert np.allclose(np.array(pos) - np.array(com), base)
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=dual.client)  # of the COM
+        com = p.getDynamicsInfo(body, -1, physicsClientId=dual.client)[3]  # in the base frame
+        R = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        assert np.allclose(np.array(pos) - R @ np.array(com), base)
         report = dual.adapter(name).read_state()
         assert report.status == AdapterStatus.IDLE and np.allclose(report.q, HOME)
         assert report.flags & StateFlags.SIMULATED
@@ -121,9 +122,9 @@ def test_tracks_a_smooth_trajectory(dual):
 
 
 def test_contact_between_arms_is_a_fault():
-    setup = load_setup(CELL, CROSS)  # moved straight, the forearms collide halfway
+    setup = load_setup(CELL, CROSS)  # moved straight, the grippers collide halfway
     with PyBulletCell.from_setup(setup) as cell:
-        goal = np.array([3.942, -1.6, 1.6, -1.571, -1.571, 0.0])
+        goal = np.array([3.942, -1.9, 1.9, -1.571, -1.571, 0.0])
         trajs = {a.name: quintic(a.start, goal, 2.5) for a in setup.arms}
         stream(cell, trajs, 2.5, stop_on_fault=True)
         for a in cell.adapters():

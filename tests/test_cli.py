@@ -45,7 +45,7 @@ def check_plan_file(path: Path, n_arms: int = 2) -> dict:
     return data
 
 
-BAD_START = ("start = [2.342, -1.6, 1.6, -1.571, -1.571, 0.0]", "start = [2.342, -1.6, 1.6]")
+BAD_START = ("start = [2.342, -1.9, 1.9, -1.571, -1.571, 0.0]", "start = [2.342, -1.9, 1.9]")
 
 
 def test_plan_solves_the_default_problem(tmp_path):
@@ -57,7 +57,7 @@ def test_plan_solves_the_default_problem(tmp_path):
     assert [a["name"] for a in data["arms"]] == ["a0", "a1"]
     assert "dual_ur5e_cross: solved" in r.stdout
     q = np.array([a["q"] for a in data["arms"]])  # (2, 51, 6)
-    toml_start = np.array([[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2)
+    toml_start = np.array([[2.342, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2)
     assert np.allclose(q[:, 0], toml_start)
 
 
@@ -65,9 +65,9 @@ def test_plan_solves_the_default_problem(tmp_path):
     (*BAD_START, "arms[0].start"),
     ("dt = 0.1", "dt = nan", "dt"),
     ('name = "a1"', 'name = "a0"', "arms[1].name"),
-    # shoulder_lift +1.6: the upper arm points into the floor
-    ('goal = [3.942, -1.6, 1.6, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]',
-     'goal = [3.942, 1.6, 1.6, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]', "arms[0].goal"),
+    # shoulder_lift +1.9: the upper arm points into the floor
+    ('goal = [3.942, -1.9, 1.9, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]',
+     'goal = [3.942, 1.9, 1.9, -1.571, -1.571, 0.0]\ntool = "robotiq_2f85"\n\n[[arms]]', "arms[0].goal"),
 ])
 def test_plan_rejects_bad_problem(tmp_path, old, new, field):
     bad = tmp_path / "bad.toml"

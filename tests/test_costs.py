@@ -320,8 +320,9 @@ def test_env_distance_gradients(cell):
         ours = dist.env.grad[:, a]
         ref = fd[a][:, a]
         ok = finite[:, a]
-        # (1e-5: central differences at h=1e-6 where two closest-point pairs nearly tie)
-        np.testing.assert_allclose(ours[ok], ref[ok], atol=1e-5)
+        # (1e-5 + 1e-4 relative: central differences at h=1e-6 where two closest-point pairs
+        # nearly tie)
+        np.testing.assert_allclose(ours[ok], ref[ok], rtol=1e-4, atol=1e-5)
         # env distances of arm a never depend on the other arm's joints (its base is fixed)
         np.testing.assert_allclose(fd[1 - a][:, a][ok], 0.0, atol=1e-6)
     # every kind of object got a non-trivial gradient somewhere

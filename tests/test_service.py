@@ -151,7 +151,7 @@ def test_status_reports_idle_and_the_joint_states(service):
     _, client, _ = service
     status = client.status()
     assert status["state"] == "idle" and status["cell"] == CELL and status["job"] is None
-    start = np.array([[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2)
+    start = np.array([[2.342, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2)
     assert np.allclose(joints(status), start, atol=1e-3)
     assert [a["status"] for a in status["arms"]] == ["IDLE", "IDLE"]
 
@@ -177,13 +177,13 @@ def test_plan_run_busy_cancel(service):
         status = client.wait_idle(30)
         assert status["last_result"]["outcome"] == "succeeded"
         assert final_summary(Path(started["run_dir"]))["recorder"]["writer_spare"] is True  # started ahead
-        assert np.allclose(joints(status), [[3.942, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
+        assert np.allclose(joints(status), [[3.942, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # run the way back (TOML text body), waiting for the end
         back = reversed_problem()
         result = client.run(back, timeout=120)
         assert result["outcome"] == "succeeded" and result["planned"]["success"]
-        assert np.allclose(joints(client.status()), [[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
+        assert np.allclose(joints(client.status()), [[2.342, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # cancel mid-motion: the arms stop, the run folder records the cancel and the requests
         replies: dict = {}
@@ -281,7 +281,7 @@ def test_stop_holds_the_adapters_until_the_next_motion(service):
     raw["name"] = "home"
     result = client.run(raw, timeout=120)
     assert result["outcome"] == "succeeded", result
-    assert np.allclose(joints(client.status()), [[2.342, -1.6, 1.6, -1.571, -1.571, 0.0]] * 2, atol=0.01)
+    assert np.allclose(joints(client.status()), [[2.342, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
 
 def test_client_without_service_fails_clearly():
