@@ -99,3 +99,28 @@ def test_model_distances_are_never_larger_than_the_meshes_and_close_to_them():
             assert model_floor <= cell.floor_distance(0, link, link_pose[link]) + 1e-9
     assert len(gaps) > 20
     assert np.median(gaps) < 0.012, f"median gap {np.median(gaps) * 1e3:.1f} mm"
+
+
+def test_the_links_whose_meshes_stay_apart_are_what_the_pair_file_disables():
+    """tools/derive_disabled_pairs.py disables every capsule pair of two links whose CAD meshes
+    stay a fixed distance apart: UR's base and upper arm, wrist 1 and wrist 3 (fewer samples
+    here; the committed file used more)."""
+    import importlib.util
+    import tomllib
+    from pathlib import Path
+
+    from planner.robot import DEFAULT_COLLISION
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("derive", root / "tools" / "derive_disabled_pairs.py")
+    derive = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(derive)
+    fixed = derive.fixed_mesh_links(load_arm_model(), 200, 0)
+    assert set(fixed) == {frozenset(("base_link", "upper_arm_link")), frozenset(("wrist_1_link", "wrist_3_link"))}
+    for lo, hi in fixed.values():
+        assert 0.015 < lo <= hi < 0.021
+    arm = load_arm_model()
+    link = {c.name: c.link for c in arm.capsules}
+    meshed = [e for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]
+              if e["reason"].startswith("fixed (meshes)")]
+    assert {frozenset((link[e["a"]], link[e["b"]])) for e in meshed} == set(fixed)

@@ -248,7 +248,7 @@ def test_self_pairs_exclude_same_adjacent_and_disabled(arm):
     data = tomllib.loads(DEFAULT_COLLISION.read_text())
     entries = data["disabled_pairs"]
     disabled = {frozenset((e["a"], e["b"])) for e in entries}
-    assert all(e["reason"].split(":")[0] in ("always", "fixed", "never") for e in entries)
+    assert all(e["reason"].split(":")[0] in ("always", "fixed", "fixed (meshes)", "never") for e in entries)
     # pairs that never come within the default clearance + 5 mm are not checked either
     apart = {frozenset((e["a"], e["b"])) for e in data.get("apart_pairs", []) if e["min"] >= 0.015}
     disabled |= apart
@@ -276,7 +276,9 @@ def test_disabled_pairs_are_what_the_derivation_finds():
     spec.loader.exec_module(derive)
     bare = load_arm_model(DEFAULT_URDF, None)
     found, warnings, _ = derive.derive(bare, 4000, 1)
-    committed = {frozenset((e["a"], e["b"])) for e in tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]}
+    entries = tomllib.loads(DEFAULT_COLLISION.read_text())["disabled_pairs"]
+    # the pairs disabled from the CAD meshes are tested in tests/test_cad_geometry.py
+    committed = {frozenset((e["a"], e["b"])) for e in entries if not e["reason"].startswith("fixed (meshes)")}
     assert committed <= {frozenset((e["a"], e["b"])) for e in found}
     assert not warnings
 

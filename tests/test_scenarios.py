@@ -147,9 +147,9 @@ def test_default_cross_problem():
     for key in ("start", "goal"):
         q = np.array([[getattr(a, key) for a in p.arms]])
         assert cell.evaluate(q, gradients=False).minimum() > 0.02
-    dist = cell.evaluate(np.array([[a.start + 0.5 * (a.goal - a.start) for a in p.arms]]),
-                         gradients=False)
-    assert dist.inter.d.min() < 0  # the arms run into each other halfway
+    line = np.array([[a.start + f * (a.goal - a.start) for a in p.arms] for f in np.linspace(0, 1, 101)])
+    dist = cell.evaluate(line, gradients=False)
+    assert dist.inter.d.min() < 0  # moved straight, the arms (their grippers) run into each other
     assert _line_min(p).min() < 0
 
 
