@@ -18,6 +18,7 @@ theorem), so only the witness points' motion matters.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING
@@ -550,6 +551,21 @@ class CellCollision:
         """Human-readable closest pair at one configuration (for error messages)."""
         group, g, k, d = self.worst_entry(dist, index)
         return f"{self.describe_entry(group, g, k)} (distance {d:.3f} m)"
+
+    def with_moving_spheres(self, spheres: list[Obstacle]) -> CellCollision:
+        """This model with its moving spheres replaced by ``spheres`` (as many, in the same
+        order: the same obstacles elsewhere and moving), sharing everything else: a re-solve
+        after a moving sphere's update needs no new model (``planner.cell_models``)."""
+        if len(spheres) != len(self.moving_spheres) or not all(o.type == "sphere" and o.moves for o in spheres):
+            raise ValueError(f"{len(self.moving_spheres)} moving spheres expected")
+        new = copy.copy(self)
+        new.moving_spheres = list(spheres)
+        new._mov_c0 = np.array([o.center for o in spheres], float).reshape(-1, 3)
+        new._mov_v = np.array([o.velocity for o in spheres], float).reshape(-1, 3)
+        new._mov_r = np.array([o.radius for o in spheres], float)
+        kept = len(self.env_names) - len(spheres)
+        new.env_names = self.env_names[:kept] + [f"moving sphere {o.id}".rstrip() for o in spheres]
+        return new
 
     def worst_arm(self, dist: CellDistances, knot: int) -> list[int]:
         """Arms involved in a contact (distance < 0) at one knot."""

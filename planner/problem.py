@@ -50,8 +50,9 @@ class Obstacle:
     radius: float | None = None  # sphere, cylinder
     length: float | None = None  # cylinder, along world z
     id: str = ""  # optional name, unique in a problem: what a world update moves or removes
-    # m/s, optional: how it moves (a world update's prediction, ``planner.updates.swept``);
-    # the planner itself treats every obstacle as where it is
+    # m/s, optional: how it moves (a world update's prediction): the game places a moving
+    # sphere where it is at each configuration's time (``CellCollision``); boxes and cylinders
+    # are where they are, or swept (``planner.updates.swept``)
     velocity: np.ndarray | None = None
 
     @property

@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .cell_models import CellModels
+from .collision import CellCollision
 from .fields import ProblemError
 from .plan import Plan
 from .problem import Problem
@@ -122,11 +124,11 @@ def _tail_arms(running: Plan, world: Problem, knot: int):
 
 
 def tail_problem(running: Plan, world: Problem, knot: int,
-                 options: ReplanOptions | None = None) -> Problem:
+                 options: ReplanOptions | None = None, cell: CellCollision | None = None) -> Problem:
     """The problem the tail solves: ``world`` (goals, obstacles, clearance, tools: the updated
     cell) starting from the running plan's knot ``knot`` (its position and velocity). The start
     is checked like a file's (ProblemError when it touches something in the new world: then no
-    splice can help, the arms must stop)."""
+    splice can help, the arms must stop); ``cell``: the world's collision model, when kept."""
     options = options or ReplanOptions()
     if not 0 <= knot <= running.steps:
         raise ValueError(f"splice knot {knot} outside the running plan's 0..{running.steps}")
@@ -135,7 +137,7 @@ def tail_problem(running: Plan, world: Problem, knot: int,
     steps = tail_steps(running, world, knot, options)
     problem = dataclasses.replace(world, name=f"{world.name}@{knot}", horizon=steps * world.dt,
                                   arms=_tail_arms(running, world, knot), warnings=())
-    return check_states(problem)
+    return check_states(problem, cell)
 
 
 def warm_controls(running: Plan, tail: Problem, knot: int) -> np.ndarray:
@@ -177,35 +179,53 @@ def splice(running: Plan, tail: Plan, knot: int) -> Plan:
                 validation=validation, goal=tail.goal)
 
 
+class ReplanSession:
+    """What the re-solves of one execution share (where they run: the solve worker): the
+    collision models of its worlds (``planner.cell_models``: a goal change, or a moving sphere
+    that moved, builds none; the model takes about as long to build as a goal change takes to
+    re-solve). ``replan`` (the module function) is one with nothing kept."""
+
+    def __init__(self, keep: int = 4):
+        self.models = CellModels(keep)
+
+    def replan(self, running: Plan, world: Problem, knot: int, options: ReplanOptions | None = None,
+               *, warm: bool = True) -> Splice:
+        """Solve the game again from ``running``'s knot ``knot`` in the updated ``world`` and
+        splice it in. ``warm=False`` solves the same tail problem cold (the comparison: the
+        solver's default initializations). ProblemError when the splice state touches something
+        in the new world."""
+        options = options or ReplanOptions()
+        start = time.perf_counter()
+        cell = self.models.get(world)
+        problem = tail_problem(running, world, knot, options, cell)
+        solver = ILQGameSolver(problem, options.planner, cell)
+        used_warm = warm
+        if warm:
+            tail = solver.solve(initial=warm_controls(running, problem, knot))
+            tail.route = "ilq:warm"
+            left = options.planner.time_limit - (time.perf_counter() - start)
+            if not tail.success and options.cold_fallback and left > 0:
+                iterations = max(1, options.planner.max_iterations - tail.iterations)
+                solver.options = dataclasses.replace(options.planner, time_limit=left, max_iterations=iterations)
+                cold = solver.solve()
+                if cold.success:
+                    tail, used_warm = cold, False
+        else:
+            tail = solver.solve()
+        elapsed = time.perf_counter() - start
+        tail.planning_time_s = elapsed
+        return Splice(plan=splice(running, tail, knot), tail=tail, knot=knot, warm=used_warm,
+                      solve_time_s=elapsed)
+
+
 def replan(running: Plan, world: Problem, knot: int, options: ReplanOptions | None = None,
            *, warm: bool = True) -> Splice:
-    """Solve the game again from ``running``'s knot ``knot`` in the updated ``world`` and splice
-    it in. ``warm=False`` solves the same tail problem cold (the comparison). ProblemError when
-    the splice state touches something in the new world."""
-    options = options or ReplanOptions()
-    start = time.perf_counter()
-    problem = tail_problem(running, world, knot, options)
-    solver = ILQGameSolver(problem, options.planner)
-    used_warm = warm
-    if warm:
-        tail = solver.solve(initial=warm_controls(running, problem, knot))
-        tail.route = "ilq:warm"
-        left = options.planner.time_limit - (time.perf_counter() - start)
-        if not tail.success and options.cold_fallback and left > 0:
-            iterations = max(1, options.planner.max_iterations - tail.iterations)
-            solver.options = dataclasses.replace(options.planner, time_limit=left, max_iterations=iterations)
-            cold = solver.solve()
-            if cold.success:
-                tail, used_warm = cold, False
-    else:
-        tail = solver.solve()
-    elapsed = time.perf_counter() - start
-    tail.planning_time_s = elapsed
-    return Splice(plan=splice(running, tail, knot), tail=tail, knot=knot, warm=used_warm,
-                  solve_time_s=elapsed)
+    """``ReplanSession.replan`` with nothing kept from earlier re-solves (every model built)."""
+    return ReplanSession().replan(running, world, knot, options, warm=warm)
 
 
-def prefix_report(running: Plan, world: Problem, from_knot: int, to_knot: int) -> ValidationReport:
+def prefix_report(running: Plan, world: Problem, from_knot: int, to_knot: int,
+                  models: CellModels | None = None) -> ValidationReport:
     """The running plan between two knots checked in the new ``world`` (collisions over the
     continuous motion and limits; goal and rest do not apply to a piece): what the arms will
     still do before a splice at ``to_knot`` takes over. Not collision-free: stop every arm."""
@@ -213,7 +233,7 @@ def prefix_report(running: Plan, world: Problem, from_knot: int, to_knot: int) -
         raise ValueError(f"knots {from_knot}..{to_knot} outside the running plan's 0..{running.steps}")
     piece = dataclasses.replace(world, arms=_tail_arms(running, world, from_knot),
                                 horizon=(to_knot - from_knot) * world.dt, warnings=())
-    validator = CellValidator(piece)
+    validator = CellValidator(piece, models.get(piece) if models is not None else None)
     return validator.validate(running.q[from_knot:to_knot + 1], running.qd[from_knot:to_knot + 1],
                               running.qdd[from_knot:to_knot])
 
@@ -229,7 +249,8 @@ class AheadReport:
 
 
 def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: int, to_knot: int,
-                 margin: float = 0.0, substeps: int = 4, standing_s: float | None = None) -> AheadReport:
+                 margin: float = 0.0, substeps: int = 4, standing_s: float | None = None,
+                 models: CellModels | None = None) -> AheadReport:
     """The running plan between two knots in ``world`` (its obstacles where they are at plan
     time ``plan_time_s``): static obstacles, the floor and the arms by ``prefix_report``; each
     moving obstacle (a velocity) where it will be at each checked moment (the knots and
@@ -238,15 +259,15 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
     later than checked: the obstacle's positions are taken at the plan's time. ``standing_s``:
     the arms stand still (a held plan clock, or at the end of the plan) somewhere between
     ``from_knot`` and the next knot for that long from when they get there: both knot states
-    against every position of the moving obstacles then."""
+    against every position of the moving obstacles then. ``models``: kept collision models
+    (checks made 10 times a second build none)."""
     moving = [o for o in world.obstacles if o.moves]
     static = dataclasses.replace(world, obstacles=tuple(o for o in world.obstacles if o not in moving),
                                  clearance=min(world.clearance + margin, 0.2), warnings=())
-    report = prefix_report(running, static, from_knot, to_knot)
+    report = prefix_report(running, static, from_knot, to_knot, models)
     out = AheadReport(report.collision_free, report.min_distance, list(report.issues))
     if not moving:
         return out
-    from .collision import CellCollision
 
     # the checked moments: knots and sub-steps, on the plan's constant-acceleration motion
     ks = np.repeat(np.arange(from_knot, to_knot), substeps)
@@ -260,7 +281,8 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
         here = running.q[[from_knot, min(from_knot + 1, running.steps)]]
         q = np.repeat(here, len(moments), axis=0)
         times = np.tile(moments, 2)
-    cell = CellCollision(dataclasses.replace(world, obstacles=()))
+    bare = dataclasses.replace(world, obstacles=())
+    cell = models.get(bare) if models is not None else CellCollision(bare)
     need = world.clearance + margin
     for o in moving:
         centres = o.center[None] + o.velocity[None] * np.maximum(times, 0.0)[:, None]

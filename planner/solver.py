@@ -174,10 +174,11 @@ class _Attempt:
 class ILQGameSolver:
     """Solver state for one problem; ``plan()`` is the usual entry point."""
 
-    def __init__(self, problem: Problem, options: PlannerOptions | None = None):
+    def __init__(self, problem: Problem, options: PlannerOptions | None = None,
+                 cell: CellCollision | None = None):
         self.problem = problem
         self.options = options or PlannerOptions()
-        self.cell = CellCollision(problem)
+        self.cell = cell or CellCollision(problem)  # (a kept one: ``planner.cell_models``)
         self.cost = GameCost(problem, self.cell, self.options.weights)
         self.A, self.B = system_matrices(problem.n_arms, problem.dt)
         self.validator = CellValidator(  # at the problem's clearance
@@ -263,6 +264,8 @@ class ILQGameSolver:
                 if float(evn.costs.sum()) < merit:
                     accepted = (Xn, Un, evn)
                     break
+                if change < o.convergence_threshold:
+                    break  # stationary by the full step: shorter ones would change less still
                 eta *= 0.5
             if accepted is None:
                 eta, step = 0.0, 0.0

@@ -29,19 +29,19 @@ if TYPE_CHECKING:  # planner.problem calls this module while loading
     from .robot import ArmModel
 
 
-def check_states(problem: Problem) -> Problem:
+def check_states(problem: Problem, cell: CellCollision | None = None) -> Problem:
     """``problem`` with the start/goal and horizon warnings attached; ProblemError if the start
-    or the goal touches."""
-    warnings = tuple(check_problem_states(problem)) + tuple(horizon_warnings(problem))
+    or the goal touches. ``cell``: the problem's collision model when the caller has it."""
+    warnings = tuple(check_problem_states(problem, cell)) + tuple(horizon_warnings(problem))
     return problem if warnings == problem.warnings else dataclasses.replace(problem, warnings=warnings)
 
 
-def check_problem_states(problem: Problem) -> list[str]:
+def check_problem_states(problem: Problem, cell: CellCollision | None = None) -> list[str]:
     """Reject a problem whose start or goal touches or penetrates anything (ProblemError,
     naming the closest pair); return a warning for each one that is closer than the problem's
     clearance without touching (the plan may then be that close near it). With moving spheres:
     the start at t = 0, the goal from the horizon for ``GOAL_DWELL_S`` (the arms stay there)."""
-    cell = CellCollision(problem)
+    cell = cell or CellCollision(problem)
     warnings = []
     goal_times = [problem.horizon]
     if len(cell.moving_spheres):

@@ -309,3 +309,57 @@ def test_the_game_plans_around_a_moving_sphere_in_time(cross, running):
     # the same sphere standing still where it crosses would be hit by that plan
     frozen = dataclasses.replace(cross, obstacles=(Obstacle("sphere", wrist, radius=0.06),))
     assert not prefix_report(result, frozen, 0, result.steps).collision_free
+
+
+def _distances(cell, q, times):
+    d = cell.evaluate(q, active_below=0.1, times=times)
+    return [(g.d, g.active_grad) for g in (d.self_, d.inter, d.env)]
+
+
+def test_kept_models_measure_like_new_ones(cross, running):
+    """CellModels: the same cell gives the kept model; one whose moving sphere moved gets it
+    moved, measuring exactly what a model built for that world measures (distances and
+    gradients, at several times); any other change builds a new model."""
+    from planner.cell_models import CellModels
+    from planner.collision import CellCollision
+
+    box = Obstacle("box", np.array([0.4, 0.0, 0.3]), size=np.array([0.1, 0.1, 0.1]), id="box")
+    ball = Obstacle("sphere", np.array([0.4, -0.4, 0.5]), radius=0.05, id="ball", velocity=np.array([0.0, 0.2, 0.0]))
+    world = dataclasses.replace(cross, obstacles=(box, ball))
+    models = CellModels()
+    first = models.get(world)
+    assert models.get(dataclasses.replace(world)) is first and (models.built, models.reused) == (1, 1)
+    moved = dataclasses.replace(ball, center=np.array([0.4, -0.2, 0.45]), velocity=np.array([0.05, 0.25, 0.0]),
+                                radius=0.07)
+    world2 = dataclasses.replace(world, obstacles=(box, moved))
+    cell2 = models.get(world2)
+    assert models.moved == 1 and cell2 is not first
+    q, times = running.q[::5], np.arange(len(running.q[::5])) * 0.5
+    for (d_kept, g_kept), (d_new, g_new) in zip(_distances(cell2, q, times),
+                                                 _distances(CellCollision(world2), q, times)):
+        assert np.array_equal(d_kept, d_new) and np.array_equal(g_kept, g_new)
+    assert cell2.env_names == CellCollision(world2).env_names
+    # the model it was moved from still measures its own world
+    for (d_a, _), (d_b, _) in zip(_distances(first, q, times), _distances(CellCollision(world), q, times)):
+        assert np.array_equal(d_a, d_b)
+    # a moved box, another clearance, a sphere that stopped: new models
+    shifted = dataclasses.replace(box, center=np.array([0.5, 0.0, 0.3]))
+    for other in (dataclasses.replace(world, obstacles=(shifted, ball)),
+                  dataclasses.replace(world, clearance=0.02),
+                  dataclasses.replace(world, obstacles=(box, dataclasses.replace(ball, velocity=None)))):
+        built = models.built
+        assert models.get(other) is not first and models.built == built + 1
+
+
+def test_a_session_replans_like_a_fresh_solve_and_keeps_its_models(running, cross):
+    """ReplanSession: the same splices as the module's replan (bit for bit), the models of
+    the worlds it has seen kept (a goal change builds none)."""
+    from planner.replan import ReplanSession
+
+    session = ReplanSession()
+    for knot, step in ((15, 0.2), (22, -0.3)):
+        world = with_goal(cross, 0, cross.arms[0].goal + step)
+        kept, fresh = session.replan(running, world, knot), replan(running, world, knot)
+        assert kept.success and fresh.success
+        assert np.array_equal(kept.plan.q, fresh.plan.q) and np.array_equal(kept.plan.qdd, fresh.plan.qdd)
+    assert session.models.built == 1 and session.models.reused == 1

@@ -5,7 +5,9 @@ the world (``goal``: one arm's goal moved by up to ``--goal-step`` rad per joint
 sphere placed on the running plan's remaining path, at a link of one arm some knots after the
 splice), then solve the tail problem warm (``planner.replan.replan``) and cold (the same tail
 problem from the solver's default initializations), interleaved, ``--repeat`` times each,
-keeping each one's fastest time. Prints per update kind: solved, median times, median of the
+keeping each one's fastest time; and warm in a ``ReplanSession`` that has the running world's
+collision models (as the solve worker has them: the update's world differs from it in goals
+or obstacles). Prints per update kind: solved, median times, median of the
 per-instance ratio warm / cold, iterations, and whether every spliced plan passes the
 executor's Ruckig check and streams, before the splice, exactly what the running plan streams.
 
@@ -27,7 +29,7 @@ from ilqarm_exec.execution.interpolate import PlanInterpolator  # noqa: E402
 from planner.collision import CellCollision  # noqa: E402
 from planner.fields import ProblemError  # noqa: E402
 from planner.problem import Obstacle, Problem  # noqa: E402
-from planner.replan import ReplanOptions, replan  # noqa: E402
+from planner.replan import ReplanOptions, ReplanSession, replan  # noqa: E402
 from planner.scenarios import generate_instance  # noqa: E402
 from planner.strategy import StrategyOptions  # noqa: E402
 from planner.strategy import plan as strategy_plan  # noqa: E402
@@ -57,6 +59,14 @@ def changed_world(kind: str, problem: Problem, running, knot: int, rng: np.rando
         return None
     sphere = Obstacle("sphere", centre, radius=float(rng.uniform(0.04, 0.08)))
     return dataclasses.replace(problem, obstacles=problem.obstacles + (sphere,))
+
+
+def kept_models_solve(running, problem: Problem, world: Problem, knot: int, options: ReplanOptions) -> float:
+    """The warm re-solve's time in a session that knows the running world (what the solve
+    worker has when the update comes: ``SolveWorker.prepare`` built its models)."""
+    session = ReplanSession()
+    session.models.get(problem)
+    return session.replan(running, world, knot, options).solve_time_s
 
 
 def stream_matches(running, spliced, knot: int) -> tuple[bool, bool]:
@@ -113,30 +123,36 @@ def main(argv=None) -> int:
                 else:
                     continue
                 cold = replan(running, world, knot, options, warm=False)
-                tw, tc = [warm.solve_time_s], [cold.solve_time_s]
-                for _ in range(args.repeat - 1):
-                    tw.append(replan(running, world, knot, options).solve_time_s)
-                    tc.append(replan(running, world, knot, options, warm=False).solve_time_s)
+                tw, tc, tk = [warm.solve_time_s], [cold.solve_time_s], []
+                for rep in range(args.repeat):
+                    if rep:
+                        tw.append(replan(running, world, knot, options).solve_time_s)
+                        tc.append(replan(running, world, knot, options, warm=False).solve_time_s)
+                    tk.append(kept_models_solve(running, problem, world, knot, options))
                 checked, same = (True, True) if args.no_stream_check else stream_matches(
                     running, warm.plan, knot) if warm.success else (False, False)
                 rows[kind].append(dict(index=index, running_checked=running_ok, knot=knot,
                                        warm_ok=warm.success, cold_ok=cold.success,
-                                       warm_s=min(tw), cold_s=min(tc), warm_it=warm.iterations,
+                                       warm_s=min(tw), cold_s=min(tc), kept_s=min(tk), warm_it=warm.iterations,
                                        cold_it=cold.iterations, used_warm=warm.warm,
                                        checked=checked, same=same, arms=problem.n_arms))
                 print(f"{scenario}-{index:04d} {kind:8s} knot {knot:2d}: warm {warm.success} "
                       f"{min(tw) * 1e3:7.1f} ms {warm.iterations:3d} it{'' if warm.warm else ' (cold fallback)'}"
+                      f" (models kept {min(tk) * 1e3:7.1f} ms)"
                       f" | cold {cold.success} {min(tc) * 1e3:7.1f} ms {cold.iterations:3d} it"
                       f" | Ruckig {checked} stream kept {same}", flush=True)
         for kind, r in rows.items():
             if not r:
                 continue
             ratio = [x["warm_s"] / x["cold_s"] for x in r]
-            med = {key: np.median([x[key] for x in r]) for key in ("warm_s", "cold_s", "warm_it", "cold_it")}
+            kept = [x["kept_s"] / x["cold_s"] for x in r]
+            med = {key: np.median([x[key] for x in r]) for key in ("warm_s", "cold_s", "kept_s", "warm_it", "cold_it")}
             print(f"\n{scenario} {kind}: {len(r)} updates, solved warm {sum(x['warm_ok'] for x in r)}"
                   f" / cold {sum(x['cold_ok'] for x in r)}; median warm {med['warm_s'] * 1e3:.1f} ms, "
                   f"cold {med['cold_s'] * 1e3:.1f} ms; median ratio warm/cold {np.median(ratio):.2f} "
-                  f"(p25 {np.percentile(ratio, 25):.2f}, p75 {np.percentile(ratio, 75):.2f}); iterations "
+                  f"(p25 {np.percentile(ratio, 25):.2f}, p75 {np.percentile(ratio, 75):.2f}); with the "
+                  f"models kept {med['kept_s'] * 1e3:.1f} ms, ratio {np.median(kept):.2f} "
+                  f"(p25 {np.percentile(kept, 25):.2f}, p75 {np.percentile(kept, 75):.2f}); iterations "
                   f"median {med['warm_it']:.0f} vs {med['cold_it']:.0f}; spliced plans Ruckig-checked "
                   f"{sum(x['checked'] for x in r)} (running plans {sum(x['running_checked'] for x in r)}), "
                   f"stream kept before the splice {sum(x['same'] for x in r)}", flush=True)

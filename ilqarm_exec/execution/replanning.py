@@ -48,6 +48,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from planner.cell_models import CellModels
 from planner.fields import ProblemError
 from planner.plan import Plan
 from planner.problem import Problem
@@ -106,7 +107,12 @@ class Replanner:
         self.recent_s: list[float] = []  # solve + preparation times of the last re-solves
         self.outcomes: list[ReplanOutcome] = []
         self.prediction_s = prediction_s
+        self.models = CellModels()  # the checks' collision models, kept (they run 10 times a second)
         self._set_world(world)
+        try:
+            self.worker.prepare(world)  # its re-solves' models, built before the first update
+        except WorkerError:
+            pass  # (a worker that ended shows at the first re-solve, which then keeps the plan)
         self._online: threading.Thread | None = None
         self._closed = threading.Event()
         self.checks = 0  # online checks made
@@ -218,7 +224,7 @@ class Replanner:
                     return self._release("the way ahead is clear again")
                 return ReplanOutcome("kept", f"the running plan clears the new obstacles "
                                              f"(minimum distance {ahead.min_distance:.3f} m)", None)
-        ahead = ahead_report(running, world, plan_time, now_knot, knot)
+        ahead = ahead_report(running, world, plan_time, now_knot, knot, models=self.models)
         if not ahead.collision_free:
             return self._stop(f"the running plan is unsafe before any splice could take over: "
                               f"{'; '.join(ahead.issues) or 'collision'}", knot, running, world, now_knot)
@@ -284,10 +290,11 @@ class Replanner:
             end = min(end, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
             margin = WINDOW_MARGIN
         standing = self.prediction_s if self._held_since is not None and moving else None
-        report = ahead_report(running, world, plan_time, now_knot, end, margin, standing_s=standing)
+        report = ahead_report(running, world, plan_time, now_knot, end, margin, standing_s=standing,
+                              models=self.models)
         if moving and end == running.steps and report.collision_free:  # then the arms stay there
             at_goal = ahead_report(running, world, plan_time, running.steps - 1, running.steps, margin,
-                                   standing_s=GOAL_DWELL_S)
+                                   standing_s=GOAL_DWELL_S, models=self.models)
             if not at_goal.collision_free:
                 return at_goal
         return report
@@ -301,7 +308,7 @@ class Replanner:
         if moving and running is not None:
             since = self._held_since if self._held_since is not None else time.monotonic()
             brake = ahead_report(running, world, self._plan_time, now_knot,
-                                 min(running.steps, now_knot + HOLD_KNOTS))
+                                 min(running.steps, now_knot + HOLD_KNOTS), models=self.models)
             if brake.collision_free and time.monotonic() - since <= MAX_HOLD_S:
                 if self._held_since is None:
                     self._held_since = since

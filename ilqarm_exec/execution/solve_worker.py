@@ -1,4 +1,5 @@
-"""The re-solve worker: a child process that runs ``planner.replan.replan`` for the executor.
+"""The re-solve worker: a child process that runs ``planner.replan.ReplanSession.replan`` for
+the executor (one session: the collision models are kept between re-solves).
 
 The planner's numba kernels hold the GIL for milliseconds at a time; in the executor's process
 they would delay the 500 Hz control loop. So re-solves run in a child process (``python -m
@@ -68,7 +69,8 @@ class SolveWorker:
         self.popen = subprocess.Popen([sys.executable, "-m", "ilqarm_exec.execution.solve_worker"],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=ROOT,
                                       bufsize=0)  # unbuffered: select() sees every byte
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one request-and-reply at a time
+        self._write_lock = threading.Lock()  # one writer on the pipe (``prepare`` does not wait)
         self._seq = 0
         self._ready = False
         self.faults = dict(faults or {})
@@ -91,14 +93,19 @@ class SolveWorker:
             if got == seq:
                 return kind, value
 
-    def _call(self, request: tuple, timeout: float):
-        with self._lock:
+    def _post(self, request: tuple) -> int:
+        """Send a request; its sequence number."""
+        with self._write_lock:
             self._seq += 1
-            seq = self._seq
             try:
-                _write(self.popen.stdin, (seq, *request))
+                _write(self.popen.stdin, (self._seq, *request))
             except (BrokenPipeError, OSError) as exc:
                 raise WorkerError(f"the solve worker ended (exit code {self.popen.poll()})") from exc
+            return self._seq
+
+    def _call(self, request: tuple, timeout: float):
+        with self._lock:
+            seq = self._post(request)
             kind, value = self._reply(seq, time.monotonic() + timeout)
         if kind == "problem":
             raise ProblemError(*value)
@@ -112,9 +119,14 @@ class SolveWorker:
             self._call(("warm",), timeout)
             self._ready = True
 
+    def prepare(self, world: Problem) -> None:
+        """Have the worker build ``world``'s collision models now, without waiting for it: the
+        first re-solve of an execution then finds them (a changed goal keeps the cell's)."""
+        self._post(("prepare", world))
+
     def solve(self, running: Plan, world: Problem, knot: int, options: ReplanOptions,
               timeout: float) -> Splice:
-        """``planner.replan.replan(running, world, knot, options)`` in the worker. TimeoutError
+        """``ReplanSession.replan(running, world, knot, options)`` in the worker. TimeoutError
         when no reply within ``timeout`` (the worker goes on; its late reply is dropped)."""
         self.wait_ready()
         return self._call(("solve", running, world, knot, options, self.faults), timeout)
@@ -152,7 +164,9 @@ def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     from planner import warmup
-    from planner.replan import replan
+    from planner.replan import ReplanSession
+
+    session = ReplanSession()  # the execution's collision models, kept between its re-solves
 
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # nothing but replies on the pipe
@@ -166,9 +180,12 @@ def main() -> int:
             if kind == "warm":
                 warmup.compile_kernels()
                 reply = ("ok", True)
+            elif kind == "prepare":
+                session.models.get(args[0])
+                reply = ("ok", True)
             elif kind == "solve":
                 *solve_args, faults = args
-                reply = ("ok", _solve_with_faults(replan, solve_args, faults))
+                reply = ("ok", _solve_with_faults(session.replan, solve_args, faults))
             else:
                 reply = ("error", f"unknown request {kind!r}")
         except ProblemError as exc:
