@@ -203,16 +203,19 @@ class GameCost:
             n = 2 * DOF * N
             Q, l = np.zeros((T + 1, N, n, n)), np.zeros((T + 1, N, n))
             R, r = np.empty((T, N, DOF, DOF)), np.empty((T, N, DOF))
+            coupled = np.zeros((T + 1, N, N), dtype=bool)  # the arms in contact, per knot
             for weight, a, group, inter in penalties:
                 if len(group.active[0]) == 0:
                     continue
                 j, g = group.active[0], group.active[1]
                 ww = weight * scale * sample_w[j]
                 arm_a, arm_b = (pairs[g, 0], pairs[g, 1]) if inter else (g, g)
+                if inter:
+                    coupled[sample_knot[j], arm_a, arm_b] = True
                 grad_b = group.active_grad_b if inter else group.active_grad
                 add_pair_penalties(Q, l, sample_knot[j], sample_tau[j], arm_a, group.active_grad,
                                    arm_b, grad_b, -ww * a, ww, inter)
             add_joint_terms(*joint_args, True, np.empty((4, N)), Q, l, R, r)
-            return LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r)
+            return LQGame(A=np.empty(0), B=np.empty(0), Q=Q, l=l, R=R, r=r, coupled=coupled)
 
         return CostEvaluation(total, dist, breakdown=costs, samples=q_samples, _quadratize=quadratize)

@@ -68,134 +68,244 @@ def lu_solve_inplace(S: np.ndarray, rhs: np.ndarray) -> bool:
     return True
 
 
-@kernel("(f8, f8[:, :, :, ::1], f8[:, :, ::1], f8[:, :, :, :, ::1], f8[:, :, :, ::1], b1,"
+@kernel(fastmath=True)
+def _riccati_step(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray, r: np.ndarray,
+                  cross: bool, Z: np.ndarray, zeta: np.ndarray, P: np.ndarray, alpha: np.ndarray,
+                  work: np.ndarray) -> bool:
+    """One backward step of the N-arm double-integrator LQ game, in place: from the value
+    functions after the step (Z (N, n, n), zeta (N, n)) to those before it, and the step's
+    strategies P (6N, n), alpha (6N). Q (N, n, n), l (N, n), R (N, N, 6, 6), r (N, N, 6): the
+    players' cost derivatives at this step. ``work``: scratch of at least ``step_work(N)``."""
+    N, n = Q.shape[0], Q.shape[1]
+    nm = DOF * N
+    h = 0.5 * dt * dt
+    o = 0  # scratch, carved into contiguous views
+    G = work[o:o + N * nm * n].reshape((N, nm, n))
+    o += N * nm * n
+    GA = work[o:o + N * nm * n].reshape((N, nm, n))
+    o += N * nm * n
+    H = work[o:o + N * nm * nm].reshape((N, nm, nm))
+    o += N * nm * nm
+    g = work[o:o + N * nm].reshape((N, nm))
+    o += N * nm
+    S = work[o:o + nm * nm].reshape((nm, nm))
+    o += nm * nm
+    sol = work[o:o + nm * (n + 1)].reshape((nm, n + 1))
+    o += nm * (n + 1)
+    W = work[o:o + nm * n].reshape((nm, n))
+    o += nm * n
+    Ha = work[o:o + nm]
+    o += nm
+    RPa = work[o:o + DOF * (n + 1)].reshape((DOF, n + 1))
+    for i in range(N):
+        Zi = Z[i]
+        for c in range(nm):
+            qc = c + DOF * (c // DOF)  # state index of control c's joint position
+            for b in range(n):
+                G[i, c, b] = h * Zi[qc, b] + dt * Zi[qc + DOF, b]
+            g[i, c] = h * zeta[i, qc] + dt * zeta[i, qc + DOF]
+        for c in range(nm):
+            for c2 in range(nm):
+                q2 = c2 + DOF * (c2 // DOF)
+                H[i, c, c2] = h * G[i, c, q2] + dt * G[i, c, q2 + DOF]
+            for b in range(n):
+                GA[i, c, b] = G[i, c, b]
+            for c2 in range(nm):
+                q2 = c2 + DOF * (c2 // DOF)
+                GA[i, c, q2 + DOF] += dt * G[i, c, q2]
+        for a in range(DOF):  # player i's first-order conditions
+            c = DOF * i + a
+            for c2 in range(nm):
+                S[c, c2] = H[i, c, c2]
+            for b in range(DOF):
+                S[c, DOF * i + b] += R[i, i, a, b]
+            for b in range(n):
+                sol[c, b] = GA[i, c, b]
+            sol[c, n] = g[i, c] + r[i, i, a]
+    if not lu_solve_inplace(S, sol):
+        return False
+    for c in range(nm):
+        for b in range(n):
+            P[c, b] = sol[c, b]
+        alpha[c] = sol[c, n]
+    for i in range(N):
+        Zi = Z[i]
+        # W = H P - GA, Ha = H alpha
+        for c in range(nm):
+            for b in range(n):
+                W[c, b] = -GA[i, c, b]
+            s = 0.0
+            for c2 in range(nm):
+                hc = H[i, c, c2]
+                for b in range(n):
+                    W[c, b] += hc * sol[c2, b]
+                s += hc * sol[c2, n]
+            Ha[c] = s
+        # zeta <- A'zeta + l - GA'alpha - P'(g - H alpha)  (uses the old zeta only)
+        for k in range(N):
+            for a in range(DOF):
+                zeta[i, DOF * (2 * k + 1) + a] += dt * zeta[i, DOF * 2 * k + a]
+        for b in range(n):
+            zeta[i, b] += l[i, b]
+        for c in range(nm):
+            al, coef = sol[c, n], g[i, c] - Ha[c]
+            for b in range(n):
+                zeta[i, b] -= GA[i, c, b] * al + sol[c, b] * coef
+        # Z <- A'Z A + Q, in place: columns qd_k += dt q_k, then rows
+        for k in range(N):
+            for a in range(DOF):
+                qc = DOF * 2 * k + a
+                for b in range(n):
+                    Zi[b, qc + DOF] += dt * Zi[b, qc]
+        for k in range(N):
+            for a in range(DOF):
+                qc = DOF * 2 * k + a
+                for b in range(n):
+                    Zi[qc + DOF, b] += dt * Zi[qc, b]
+        # upper triangle: + Q + P'W - GA'P
+        for a in range(n):
+            for b in range(a, n):
+                Zi[a, b] += Q[i, a, b]
+        for c in range(nm):
+            for a in range(n):
+                pa, ga = sol[c, a], GA[i, c, a]
+                for b in range(a, n):
+                    Zi[a, b] += pa * W[c, b] - ga * sol[c, b]
+        # control cost terms: sum_j P_j'R_ij P_j and P_j'(R_ij alpha_j - r_ij)
+        for j in range(N):
+            if j != i and not cross:
+                continue
+            c0 = DOF * j
+            for a in range(DOF):
+                for b in range(n + 1):
+                    s = 0.0
+                    for k in range(DOF):
+                        s += R[i, j, a, k] * sol[c0 + k, b]
+                    RPa[a, b] = s
+                RPa[a, n] -= r[i, j, a]
+            for k in range(DOF):
+                for a in range(n):
+                    pa = sol[c0 + k, a]
+                    for b in range(a, n):
+                        Zi[a, b] += pa * RPa[k, b]
+                    zeta[i, a] += pa * RPa[k, n]
+        for a in range(n):
+            for b in range(a):
+                Zi[a, b] = Zi[b, a]
+    return True
+
+
+@kernel()
+def step_work(n_players: int) -> int:
+    """The scratch ``_riccati_step`` needs for ``n_players`` (floats)."""
+    nm, n = DOF * n_players, 2 * DOF * n_players
+    return n_players * (2 * nm * n + nm * nm + nm) + nm * nm + nm * (n + 1) + nm * n + nm + DOF * (n + 1)
+
+
+@kernel("(f8, f8[:, :, :, ::1], f8[:, :, ::1], f8[:, :, :, :, ::1], f8[:, :, :, ::1], b1, b1[:, :, ::1],"
         " f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[:, ::1])", fastmath=True)
 def double_integrator_riccati(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray,
-                              r: np.ndarray, cross: bool, P_out: np.ndarray, a_out: np.ndarray,
-                              Z: np.ndarray, zeta: np.ndarray) -> bool:
+                              r: np.ndarray, cross: bool, coupled: np.ndarray, P_out: np.ndarray,
+                              a_out: np.ndarray, Z: np.ndarray, zeta: np.ndarray) -> bool:
     """Feedback Nash strategies of the N-arm double-integrator LQ game.
 
     Q (T+1, N, n, n), l (T+1, N, n); R (T, N, N, 6, 6), r (T, N, N, 6) in the general form
-    (``cross`` False: only R[t, i, i] / r[t, i, i] are read). Outputs P_out (T, 6N, n),
-    a_out (T, 6N) and the value functions at t = 0 in Z (N, n, n), zeta (N, n).
-    Returns False if a step's first-order conditions are singular.
+    (``cross`` False: only R[t, i, i] / r[t, i, i] are read); ``coupled`` (T+1, N, N): which
+    arms the players' costs couple at each step (with ``cross``, R / r couple them too and must
+    be marked; all True: no structure assumed). Outputs P_out (T, 6N, n), a_out (T, 6N) and the
+    value functions at t = 0 in Z (N, n, n), zeta (N, n). Returns False if a step's
+    first-order conditions are singular.
+
+    Backward from the horizon, the arms coupled at some later step form groups; a group's
+    players' value functions and strategies involve only the group's arms (their Z and P
+    entries elsewhere stay zero), so each step solves one small game per group, gathered into
+    contiguous scratch (``_riccati_step``): with arms rarely in contact, N one-arm games at
+    most steps.
     """
     T, N, n = P_out.shape[0], Q.shape[1], Q.shape[2]
-    nm = DOF * N
-    h = 0.5 * dt * dt
-    for i in range(N):  # Z = Q[T], zeta = l[T] (elementwise: an array assignment compiles
-        for a in range(n):  # numba's shape checks, with their error messages)
+    for i in range(N):
+        for a in range(n):
             zeta[i, a] = l[T, i, a]
             for b in range(n):
                 Z[i, a, b] = Q[T, i, a, b]
-    G = np.empty((N, nm, n))
-    GA = np.empty((N, nm, n))
-    H = np.empty((N, nm, nm))
-    g = np.empty((N, nm))
-    S = np.empty((nm, nm))
-    sol = np.empty((nm, n + 1))
-    W = np.empty((nm, n))
-    Ha = np.empty(nm)
-    RPa = np.empty((DOF, n + 1))
-    qrow = np.empty(nm, np.int64)  # state index of control c's joint position
-    for c in range(nm):
-        qrow[c] = c + DOF * (c // DOF)
-    for t in range(T - 1, -1, -1):
-        for i in range(N):
-            Zi = Z[i]
-            for c in range(nm):
-                qc = qrow[c]
-                for b in range(n):
-                    G[i, c, b] = h * Zi[qc, b] + dt * Zi[qc + DOF, b]
-                g[i, c] = h * zeta[i, qc] + dt * zeta[i, qc + DOF]
-            for c in range(nm):
-                for c2 in range(nm):
-                    q2 = qrow[c2]
-                    H[i, c, c2] = h * G[i, c, q2] + dt * G[i, c, q2 + DOF]
-                for b in range(n):
-                    GA[i, c, b] = G[i, c, b]
-                for c2 in range(nm):
-                    q2 = qrow[c2]
-                    GA[i, c, q2 + DOF] += dt * G[i, c, q2]
-            for a in range(DOF):  # player i's first-order conditions
-                c = DOF * i + a
-                for c2 in range(nm):
-                    S[c, c2] = H[i, c, c2]
-                for b in range(DOF):
-                    S[c, DOF * i + b] += R[t, i, i, a, b]
-                for b in range(n):
-                    sol[c, b] = GA[i, c, b]
-                sol[c, n] = g[i, c] + r[t, i, i, a]
-        if not lu_solve_inplace(S, sol):
-            return False
-        for c in range(nm):
+    for t in range(T):
+        for c in range(DOF * N):
+            a_out[t, c] = 0.0
             for b in range(n):
-                P_out[t, c, b] = sol[c, b]
-            a_out[t, c] = sol[c, n]
-        for i in range(N):
-            Zi = Z[i]
-            # W = H P - GA, Ha = H alpha
-            for c in range(nm):
-                for b in range(n):
-                    W[c, b] = -GA[i, c, b]
-                s = 0.0
-                for c2 in range(nm):
-                    hc = H[i, c, c2]
-                    for b in range(n):
-                        W[c, b] += hc * sol[c2, b]
-                    s += hc * sol[c2, n]
-                Ha[c] = s
-            # zeta <- A'zeta + l - GA'alpha - P'(g - H alpha)  (uses the old zeta only)
-            for k in range(N):
-                for a in range(DOF):
-                    zeta[i, DOF * (2 * k + 1) + a] += dt * zeta[i, DOF * 2 * k + a]
-            for b in range(n):
-                zeta[i, b] += l[t, i, b]
-            for c in range(nm):
-                al, coef = sol[c, n], g[i, c] - Ha[c]
-                for b in range(n):
-                    zeta[i, b] -= GA[i, c, b] * al + sol[c, b] * coef
-            # Z <- A'Z A + Q, in place: columns qd_k += dt q_k, then rows
-            for k in range(N):
-                for a in range(DOF):
-                    qc = DOF * 2 * k + a
-                    for b in range(n):
-                        Zi[b, qc + DOF] += dt * Zi[b, qc]
-            for k in range(N):
-                for a in range(DOF):
-                    qc = DOF * 2 * k + a
-                    for b in range(n):
-                        Zi[qc + DOF, b] += dt * Zi[qc, b]
-            # upper triangle: + Q + P'W - GA'P
-            for a in range(n):
-                for b in range(a, n):
-                    Zi[a, b] += Q[t, i, a, b]
-            for c in range(nm):
-                for a in range(n):
-                    pa, ga = sol[c, a], GA[i, c, a]
-                    for b in range(a, n):
-                        Zi[a, b] += pa * W[c, b] - ga * sol[c, b]
-            # control cost terms: sum_j P_j'R_ij P_j and P_j'(R_ij alpha_j - r_ij)
-            for j in range(N):
-                if j != i and not cross:
-                    continue
-                c0 = DOF * j
-                for a in range(DOF):
-                    for b in range(n + 1):
-                        s = 0.0
-                        for k in range(DOF):
-                            s += R[t, i, j, a, k] * sol[c0 + k, b]
-                        RPa[a, b] = s
-                    RPa[a, n] -= r[t, i, j, a]
-                for k in range(DOF):
-                    for a in range(n):
-                        pa = sol[c0 + k, a]
-                        for b in range(a, n):
-                            Zi[a, b] += pa * RPa[k, b]
-                        zeta[i, a] += pa * RPa[k, n]
-            for a in range(n):
-                for b in range(a):
-                    Zi[a, b] = Zi[b, a]
+                P_out[t, c, b] = 0.0
+    group = np.arange(N)  # each arm's group: its lowest arm (groups only merge going backward)
+    members = np.empty(N, np.int64)
+    sidx = np.empty(n, np.int64)  # the group's state indices in the cell's state
+    cidx = np.empty(DOF * N, np.int64)  # and its control indices
+    work = np.empty(step_work(N))
+    buffers = np.empty(N * (2 * n * n + 2 * n) + N * N * DOF * (DOF + 1) + DOF * N * (n + 1))
+    for t in range(T, -1, -1):
+        for a in range(N):  # merge the groups of arms coupled at t
+            for b in range(a + 1, N):
+                if coupled[t, a, b] and group[a] != group[b]:
+                    old, new = max(group[a], group[b]), min(group[a], group[b])
+                    for k in range(N):
+                        if group[k] == old:
+                            group[k] = new
+        if t == T:
+            continue
+        for lead in range(N):
+            if group[lead] != lead:
+                continue
+            k = 0
+            for a in range(N):
+                if group[a] == lead:
+                    members[k] = a
+                    k += 1
+            nc, mc = 2 * DOF * k, DOF * k
+            for x in range(nc):
+                sidx[x] = 2 * DOF * members[x // (2 * DOF)] + x % (2 * DOF)
+            for c in range(mc):
+                cidx[c] = DOF * members[c // DOF] + c % DOF
+            o = 0  # the group's game, gathered into contiguous views of ``buffers``
+            Zc = buffers[o:o + k * nc * nc].reshape((k, nc, nc))
+            o += k * nc * nc
+            Qc = buffers[o:o + k * nc * nc].reshape((k, nc, nc))
+            o += k * nc * nc
+            zc = buffers[o:o + k * nc].reshape((k, nc))
+            o += k * nc
+            lc = buffers[o:o + k * nc].reshape((k, nc))
+            o += k * nc
+            Rc = buffers[o:o + k * k * DOF * DOF].reshape((k, k, DOF, DOF))
+            o += k * k * DOF * DOF
+            rc = buffers[o:o + k * k * DOF].reshape((k, k, DOF))
+            o += k * k * DOF
+            Pc = buffers[o:o + mc * nc].reshape((mc, nc))
+            o += mc * nc
+            ac = buffers[o:o + mc]
+            for i in range(k):
+                pi = members[i]
+                for x in range(nc):
+                    sx = sidx[x]
+                    zc[i, x] = zeta[pi, sx]
+                    lc[i, x] = l[t, pi, sx]
+                    for y in range(nc):
+                        Zc[i, x, y] = Z[pi, sx, sidx[y]]
+                        Qc[i, x, y] = Q[t, pi, sx, sidx[y]]
+                for j in range(k):
+                    for a in range(DOF):
+                        rc[i, j, a] = r[t, pi, members[j], a]
+                        for b in range(DOF):
+                            Rc[i, j, a, b] = R[t, pi, members[j], a, b]
+            if not _riccati_step(dt, Qc, lc, Rc, rc, cross, Zc, zc, Pc, ac, work):
+                return False
+            for i in range(k):
+                pi = members[i]
+                for x in range(nc):
+                    sx = sidx[x]
+                    zeta[pi, sx] = zc[i, x]
+                    for y in range(nc):
+                        Z[pi, sx, sidx[y]] = Zc[i, x, y]
+            for c in range(mc):
+                row = cidx[c]
+                a_out[t, row] = ac[c]
+                for x in range(nc):
+                    P_out[t, row, sidx[x]] = Pc[c, x]
     return True
 
 

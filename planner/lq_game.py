@@ -10,6 +10,14 @@ all players' gains; stacking them gives one (non-symmetric) system S [P, alpha] 
 solved once for both right-hand sides. Then the players' value functions
 ``1/2 dx'Z_i dx + zeta_i'dx`` are propagated through the closed loop F = A - sum_j B_j P_j,
 keeping the cross terms R_ij (j != i) and the control gradients r_ij.
+
+Structure. With decoupled dynamics (each arm its own double integrator) and own-only control
+costs, player i's value function involves only the arms some player's cost couples with arm i
+at a later step (in the arm game: the arms in contact with it, directly or through others).
+Backward from the horizon such arms form groups that only merge; each step is then one small
+game per group (``kernels.double_integrator_riccati``), exactly the same strategies.
+Arms are in contact at few steps of a plan, so most steps are N games of one arm: the
+recursion's O(N^4) per step becomes about O(N) there.
 """
 
 from __future__ import annotations
@@ -40,6 +48,10 @@ class LQGame:
     # Set when A, B are the arms' double integrator (``dynamics.system_matrices`` with this
     # dt, 6 controls per player): small games then take the compiled, structured recursion.
     double_integrator_dt: float | None = None
+    # (T+1, N, N) bool, optional: which arms some player's cost couples at each step (Q_i's
+    # off-diagonal arm blocks; the arms in contact). Known, the double-integrator recursion
+    # solves each group of arms coupled from a step on as its own game (kernels.py).
+    coupled: np.ndarray | None = None
 
     @property
     def horizon(self) -> int:
@@ -65,14 +77,19 @@ def _at(M: np.ndarray, t: int, ndim: int) -> np.ndarray:
 
 
 # Up to this many players the compiled recursion (kernels.py) is faster than the dense numpy
-# one below; with more, the dense products' BLAS calls win (measured 2026-12-13 on games taken
-# from ring2/3/4 plans: 0.77 vs 2.33 ms, 2.85 vs 3.57 ms, 9.8 vs 6.1 ms per solve).
+# one below on a game whose couplings are not known (all arms coupled at every step); with
+# more, the dense products' BLAS calls win (measured 2026-12-13 on games taken from ring2/3/4
+# plans: 0.77 vs 2.33 ms, 2.85 vs 3.57 ms, 9.8 vs 6.1 ms per solve). With the couplings known
+# (``LQGame.coupled``, as the planner's games have them) the compiled recursion by groups wins
+# for any number (2026-12-24, games from ring2/3/4 plans: 0.27 vs 1.60, 0.57 vs 2.73, 0.89 vs
+# 4.83 ms per solve; BENCHMARKS.md).
 STRUCTURED_MAX_PLAYERS = 3
 
 
 def solve_lq_game(game: LQGame) -> LQStrategy:
     """Feedback Nash strategies of ``game`` (see the module docstring)."""
-    if game.double_integrator_dt is not None and game.n_players <= STRUCTURED_MAX_PLAYERS:
+    grouped = game.coupled is not None and game.R.ndim == 4
+    if game.double_integrator_dt is not None and (grouped or game.n_players <= STRUCTURED_MAX_PLAYERS):
         strategy = _solve_double_integrator(game)
         if strategy is not None:
             return strategy
@@ -90,11 +107,15 @@ def _solve_double_integrator(game: LQGame) -> LQStrategy | None:
         cross = False
     else:
         R, r, cross = np.ascontiguousarray(game.R), np.ascontiguousarray(game.r), True
+    if game.coupled is not None and not cross:
+        coupled = np.ascontiguousarray(game.coupled, dtype=bool)
+    else:  # (cross terms: which players' controls each one's cost involves is not recorded)
+        coupled = np.ones((T + 1, N, N), dtype=bool)
     P, alpha = np.empty((T, N * m, n)), np.empty((T, N * m))
     Z, zeta = np.empty((N, n, n)), np.empty((N, n))
     ok = kernels.double_integrator_riccati(
         float(game.double_integrator_dt), np.ascontiguousarray(game.Q, dtype=float),
-        np.ascontiguousarray(game.l, dtype=float), R, r, cross, P, alpha, Z, zeta)
+        np.ascontiguousarray(game.l, dtype=float), R, r, cross, coupled, P, alpha, Z, zeta)
     return LQStrategy(P, alpha, Z, zeta) if ok else None
 
 

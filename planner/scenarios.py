@@ -3,6 +3,8 @@
 Scenarios (paper Section IV-A, plus the real two-arm cell of Section IV-C):
 
 * ``ring2``, ``ring3``, ``ring4`` -- 2, 3, 4 UR5e arms evenly on a circle of radius 0.6 m
+  (and, not the paper's, ``ring6`` / ``ring8`` in ``SCALING_SCENARIOS``: 6 / 8 arms whose
+  neighbours are as far apart as ring4's)
   (base z = 0), each facing the centre: the arm at angle phi has base yaw phi + pi, so its
   base +x axis points at the centre. The floor is the only static obstacle.
 * ``ring2_obs`` -- ``ring2`` plus 3-5 static obstacles (boxes, cylinders, spheres) in the
@@ -108,11 +110,32 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
+# Larger cells for the planning time against the number of arms (issue 17): rings whose
+# neighbours are as far apart as ring4's (0.85 m), so that each arm shares its space with two
+# neighbours as there, and the cell grows with the arms (a 0.6 m circle would put 8 bases
+# 0.46 m apart, inside each other's reach everywhere).
+RING_SPACING = 2.0 * RING_RADIUS * math.sin(math.pi / 4)
+
+
+def spaced_ring_radius(n_arms: int) -> float:
+    """The radius of the circle whose ``n_arms`` bases are ``RING_SPACING`` apart."""
+    return RING_SPACING / (2.0 * math.sin(math.pi / n_arms))
+
+
+SCALING_SCENARIOS: dict[str, Scenario] = {
+    f"ring{n}": Scenario(f"ring{n}", ring_bases(n, spaced_ring_radius(n)), False,
+                         f"{n} arms on a {spaced_ring_radius(n):.2f} m circle (neighbours 0.85 m apart), floor")
+    for n in (6, 8)
+}
+
+
 def get_scenario(name: str) -> Scenario:
+    """The paper's scenarios (``SCENARIOS``) and the larger rings (``SCALING_SCENARIOS``)."""
+    known = {**SCENARIOS, **SCALING_SCENARIOS}
     try:
-        return SCENARIOS[name]
+        return known[name]
     except KeyError:
-        raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})") from None
+        raise ValueError(f"unknown scenario {name!r} (known: {', '.join(known)})") from None
 
 
 @dataclass(frozen=True)

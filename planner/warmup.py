@@ -41,7 +41,7 @@ WORKERS = 2
 # Cold compile seconds per kernel on the 2-vCPU benchmark machine (BENCHMARKS.md, issue 17):
 # what the split over workers balances, and what the expected time says. Unlisted: 0.5 s.
 COSTS = {
-    "planner.kernels.double_integrator_riccati": 4.8,  # with lu_solve_inplace
+    "planner.kernels.double_integrator_riccati": 4.8,  # with _riccati_step, lu_solve_inplace
     "planner.geometry.capsule_pairs": 1.8,  # with capsule_distance, segment_closest
     "planner.kernels.add_joint_terms": 1.1,
     "planner.feasibility._reachable": 0.8,

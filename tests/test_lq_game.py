@@ -303,6 +303,63 @@ def test_structured_recursion_equals_dense_and_is_a_nash_equilibrium(rng, N, cro
         np.testing.assert_allclose(fast.alpha[:, rows], k, atol=1e-8 * (1 + np.abs(k).max()), rtol=0)
 
 
+def arm_contact_game(rng, N: int, T: int, contacts: list[tuple[int, int, int]], dt: float = 0.1) -> LQGame:
+    """A game on the N-arm double integrator with the arm game's structure: each player's
+    cost on its own arm (own-only control costs, the terminal cost too), plus, at each listed
+    (step, arm a, arm b), a term both players a and b pay that couples the two arms."""
+    from planner.dynamics import system_matrices
+
+    n, m = 12 * N, 6
+    A, B = system_matrices(N, dt)
+    Q, l = np.zeros((T + 1, N, n, n)), np.zeros((T + 1, N, n))
+    coupled = np.zeros((T + 1, N, N), dtype=bool)
+    for t in range(T + 1):
+        for i in range(N):
+            own = slice(12 * i, 12 * i + 12)
+            Q[t, i, own, own] = 1e2 * _psd(rng, 12, rank=6)
+            l[t, i, own] = 10 * rng.normal(size=12)
+    for t, a, b in contacts:
+        both = np.r_[12 * a:12 * a + 12, 12 * b:12 * b + 12]
+        term = 1e2 * _psd(rng, 24, rank=3)
+        for i in (a, b):
+            Q[t, i][np.ix_(both, both)] += term
+        coupled[t, a, b] = True
+    R = np.array([[_psd(rng, m) + 0.5 * np.eye(m) for _ in range(N)] for _ in range(T)])
+    r = rng.normal(size=(T, N, m))
+    return LQGame(A=A, B=B, Q=Q, l=l, R=R, r=r, double_integrator_dt=dt, coupled=coupled)
+
+
+@pytest.mark.parametrize("N, contacts", [
+    (2, []),  # never in contact: two one-arm games at every step
+    (3, [(9, 0, 2)]),  # one contact late: arms 0 and 2 one game before it, 1 alone throughout
+    (4, [(3, 0, 1), (6, 2, 3), (8, 1, 2)]),  # groups that merge going backward
+    (4, [(12, 0, 1)]),  # a contact at the terminal knot
+])
+def test_recursion_by_groups_of_arms_in_contact_equals_the_dense_one(rng, N, contacts):
+    """The compiled recursion solves each group of arms coupled from a step on as its own game
+    (LQGame.coupled): the same strategies and value functions as the dense recursion over
+    the whole state, and no arm's strategy reads an arm it is not coupled with."""
+    from planner import lq_game
+
+    T = 12
+    game = arm_contact_game(rng, N, T, contacts)
+    grouped = lq_game.solve_lq_game(game)
+    dense = lq_game._solve_dense(game)
+    for field in ("P", "alpha", "Z", "zeta"):
+        a, b = getattr(grouped, field), getattr(dense, field)
+        np.testing.assert_allclose(a, b, atol=1e-9 * (1 + np.abs(b).max()), rtol=0)
+    # before any contact (going backward), each arm's gains read its own state only
+    last = max((t for t, _, _ in contacts), default=-1)
+    for t in range(last + 1, T):
+        for i in range(N):
+            rows, others = slice(6 * i, 6 * i + 6), np.r_[0:12 * i, 12 * i + 12:12 * N]
+            assert not np.any(grouped.P[t, rows][:, others])
+    # the game without the structure (coupled unknown) solves to the same
+    unknown = lq_game.solve_lq_game(LQGame(A=game.A, B=game.B, Q=game.Q, l=game.l, R=game.R, r=game.r,
+                                           double_integrator_dt=0.1))
+    np.testing.assert_allclose(unknown.P, dense.P, atol=1e-9 * (1 + np.abs(dense.P).max()), rtol=0)
+
+
 def test_structured_recursion_reports_a_singular_system():
     from planner import lq_game
 

@@ -165,10 +165,12 @@ def test_default_cross_problem():
 
 
 def test_cli_names_match_the_planner():
-    from ilqarm_exec.cli.planning import SCENARIO_NAMES, VARIANT_NAMES
+    from ilqarm_exec.cli.planning import LARGER_SCENARIO_NAMES, SCENARIO_NAMES, VARIANT_NAMES
     from planner.bench import VARIANTS
+    from planner.scenarios import SCALING_SCENARIOS
 
     assert SCENARIO_NAMES == tuple(SCENARIOS)
+    assert LARGER_SCENARIO_NAMES == tuple(SCALING_SCENARIOS)
     assert VARIANT_NAMES == VARIANTS
 
 
@@ -209,3 +211,19 @@ def test_full_joint_range_instances_are_joinable_and_have_time_enough():
         assert p.horizon >= max(5.0, HORIZON_SLACK * need - p.dt)
         long += p.horizon > 5.0
     assert long > 0  # over +-2 pi most motions need more than 5 s / 1.8
+
+
+def test_larger_rings_keep_ring4s_neighbour_spacing():
+    """ring6 / ring8 (planning time against the number of arms): neighbours 0.85 m apart as in
+    ring4, instances drawn like the paper's (clear starts and goals, a colliding straight line)."""
+    from planner.scenarios import RING_SPACING, SCALING_SCENARIOS
+
+    ring4 = np.array(get_scenario("ring4").bases)[:, :2]
+    assert np.isclose(np.linalg.norm(ring4[0] - ring4[1]), RING_SPACING)
+    for name, n in (("ring6", 6), ("ring8", 8)):
+        sc = get_scenario(name)
+        assert sc is SCALING_SCENARIOS[name] and sc.n_arms == n and name not in SCENARIOS
+        xy = np.array(sc.bases)[:, :2]
+        assert np.allclose(np.linalg.norm(xy - np.roll(xy, 1, axis=0), axis=1), RING_SPACING)
+        p = generate_instance(name, 0, seed=SEED)
+        assert p.n_arms == n and _line_min(p).min() < 0

@@ -21,6 +21,7 @@ from .common import (
 )
 from .inputs import arm_model
 from .planning import (
+    LARGER_SCENARIO_NAMES,
     PLANNER_NAMES,
     SCENARIO_NAMES,
     VARIANT_NAMES,
@@ -79,8 +80,9 @@ def add_scenarios(subparsers) -> None:
                     "obstacles; cell: the real cell, two UR5e 0.8 m apart; cell_obs: with "
                     "obstacles). Starts and goals are collision-free; the straight-line motion "
                     "collides.")
-    p.add_argument("scenario", type=csv_list(names, "scenario"),
-                   help=f"scenario name ({', '.join(names)}), a comma-separated list or 'all'")
+    p.add_argument("scenario", type=csv_list(names + LARGER_SCENARIO_NAMES, "scenario", names),
+                   help=f"scenario name ({', '.join(names)}; or the larger rings "
+                        f"{', '.join(LARGER_SCENARIO_NAMES)}), a comma-separated list or 'all' (the six)")
     p.add_argument("--count", "-n", type=positive_int, default=10, help="instances (default 10)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", "-o", type=Path, required=True,
@@ -141,8 +143,10 @@ def add_bench(subparsers) -> None:
                     "with every variant and report SR, PT, PL, PL/straight-line, iterations and "
                     "#CL. Writes table.md, results.csv, results.json, instances.jsonl and the "
                     "instances (instances/<scenario>/*.toml) into --out.")
-    p.add_argument("--scenarios", type=csv_list(names, "scenario"), default=list(names),
-                   help=f"comma-separated scenarios (default: all: {','.join(names)})")
+    p.add_argument("--scenarios", type=csv_list(names + LARGER_SCENARIO_NAMES, "scenario", names),
+                   default=list(names),
+                   help=f"comma-separated scenarios (default: all: {','.join(names)}; also the larger "
+                        f"rings {', '.join(LARGER_SCENARIO_NAMES)}: 6 and 8 arms)")
     p.add_argument("--count", "-n", type=positive_int, default=250,
                    help="instances per scenario (default 250, the paper's)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")

@@ -70,13 +70,14 @@ def positive_float(text: str) -> float:
     return value
 
 
-def csv_list(known: tuple[str, ...], what: str) -> Callable[[str], list[str]]:
+def csv_list(known: tuple[str, ...], what: str, all_of: tuple[str, ...] | None = None) -> Callable[[str], list[str]]:
+    """A comma-separated subset of ``known``; 'all' is ``all_of`` (default: every one known)."""
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         if not items:
             raise argparse.ArgumentTypeError(f"empty list of {what}")
         if items == ["all"]:
-            return list(known)
+            return list(all_of or known)
         bad = [t for t in items if t not in known]
         if bad:
             raise argparse.ArgumentTypeError(

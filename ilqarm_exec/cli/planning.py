@@ -13,6 +13,8 @@ from .common import non_negative_float, positive_float, positive_int
 # the subcommands that do not plan) does not import the planner (pinocchio, coal). They mirror
 # planner.scenarios.SCENARIOS and planner.bench.VARIANTS (a test checks they agree).
 SCENARIO_NAMES = ("ring2", "ring3", "ring4", "ring2_obs", "cell", "cell_obs")
+# planner.scenarios.SCALING_SCENARIOS: accepted by name, not in 'all' (the paper's six)
+LARGER_SCENARIO_NAMES = ("ring6", "ring8")
 VARIANT_NAMES = ("full", "no_self_collision", "pseudo_huber", "running_goal")
 # planner.baselines.PLANNERS
 PLANNER_NAMES = ("strategy", "ilq", "rrtconnect", "rrtstar", "chomp", "br-chomp")

@@ -147,23 +147,37 @@ def plot_sr_pt(rows: Sequence[dict[str, Any]], path: str | Path, title: str = ""
     scenarios, planners = _ordered(rows, "scenario"), _ordered(rows, "variant")
     sr = {(r["scenario"], r["variant"]): r.get("SR") for r in rows}
     pt = {(r["scenario"], r["variant"]): r.get("PT_mean") for r in rows}
-    panel_w = max(420, 70 * len(scenarios) * max(1, len(planners)) // 2)
-    W = 2 * panel_w + 260
-    col_w = max([Canvas.text_width(label(p)) for p in planners] + [100]) + 60
+    plot_panels(path, scenarios, planners, [("SUCCESS RATE (%)", sr, False),
+                                            ("PLANNING TIME (S, MEAN OVER SUCCESSES)", pt, True)], title)
+
+
+def plot_panels(path: str | Path, groups: list[str], series: list[str],
+                panels: Sequence[tuple[str, dict[tuple[str, str], float | None], bool]], title: str = "",
+                names: dict[str, str] | None = None) -> None:
+    """PNG: one bar chart per panel (its title, the values by (group, series), log scale or a
+    0-100 % axis), side by side; bars grouped by ``groups``, one colour per series (legend:
+    ``names``, else the planners' labels); X marks a missing value."""
+    def name(s: str) -> str:
+        return (names or {}).get(s) or label(s)
+
+    panel_w = max(420, 70 * len(groups) * max(1, len(series)) // 2)
+    k = len(panels)
+    W = k * panel_w + 110 * (k - 1) + 150
+    col_w = max([Canvas.text_width(name(p)) for p in series] + [100]) + 60
     per_row = max(1, int((W - 160) // col_w))
-    legend_rows = math.ceil(len(planners) / per_row)
+    legend_rows = math.ceil(len(series) / per_row)
     H = 500 + 30 * legend_rows
     c = Canvas(W, H)
     if title:
         c.text(W / 2, 14, title, INK, 2, "center")
     top, bottom = 110, 420
-    _panel(c, (110, top, 110 + panel_w, bottom), scenarios, planners, sr, "SUCCESS RATE (%)", False)
-    _panel(c, (W - panel_w - 40, top, W - 40, bottom), scenarios, planners, pt,
-           "PLANNING TIME (S, MEAN OVER SUCCESSES)", True)
+    for j, (heading, values, log) in enumerate(panels):
+        x = 110 + j * (panel_w + 110)
+        _panel(c, (x, top, x + panel_w, bottom), groups, series, values, heading, log)
     lx, ly = 110, 470
-    for k, p in enumerate(planners):
+    for k, p in enumerate(series):
         x = lx + (k % per_row) * col_w
         y = ly + (k // per_row) * 30
         c.rect(x, y, x + 18, y + 14, COLORS[k % len(COLORS)])
-        c.text(x + 26, y, label(p), INK, 2)
+        c.text(x + 26, y, name(p), INK, 2)
     c.save(path)
