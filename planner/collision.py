@@ -28,7 +28,7 @@ import numpy as np
 
 from .compiled import kernel
 from .geometry import capsule_capsule, capsule_pairs
-from .kinematics import Frames, axis_reach_bounds, forward_kinematics, point_rates, transform_points
+from .kinematics import Frames, axis_reach_bounds, forward_kinematics, point_rates_at, transform_points
 from .robot import DOF, base_transform
 
 if TYPE_CHECKING:  # the problem's values are read, never built here: no import of the loader
@@ -87,7 +87,7 @@ class _Geometry:
     w0: np.ndarray  # (M, N, C, 3) axis start points
     w1: np.ndarray
     mid: np.ndarray
-    axes: np.ndarray  # (M, N, 6, 3) joint axes
+    poses: np.ndarray  # (M, N, 7, 4, 4) link poses (their z: the joint axes)
     moments: np.ndarray  # (M, N, 6, 3) axis x origin (Plucker moments)
     link_pose: np.ndarray  # (M, N, C, 4, 4)
     gradients: bool
@@ -329,7 +329,7 @@ class CellCollision:
         threshold = np.inf if active_below is None else active_below
         frames = self.frames(q)
         w0, w1, mid, moments = capsule_world(frames.poses, self.joint, self.p0, self.p1)
-        geo = _Geometry(w0, w1, mid, frames.axes, moments, frames.poses[:, :, self.joint],
+        geo = _Geometry(w0, w1, mid, frames.poses, moments, frames.poses[:, :, self.joint],
                         gradients, threshold, exact_below,
                         None if times is None else np.asarray(times, float).reshape(-1))
         groups = self._capsule_groups(geo)
@@ -340,7 +340,7 @@ class CellCollision:
 
     def _capsule_groups(self, geo: _Geometry) -> tuple[PairDistances, ...]:
         """Every capsule pair (self, inter, env static) in one compiled pass, then the floor
-        and coal obstacles; gradients of the active entries by point_rates."""
+        and coal obstacles; gradients of the active entries by point_rates_at."""
         m, n, C = geo.w0.shape[:3]
         K = len(self._cap_a)
         flat = lambda x: np.ascontiguousarray(x.reshape(m, n * C, 3))  # noqa: E731
@@ -365,8 +365,8 @@ class CellCollision:
         am, ak = act_m[:count], act_k[:count]
         pa, pb, nrm = pa[:count], pb[:count], nrm[:count]
         arm_a, arm_b = self._arm_a[ak], self._arm_b[ak]
-        rate_a = point_rates(geo.axes[am, arm_a], geo.moments[am, arm_a], self._joint_a[ak], pa, nrm)
-        rate_b = point_rates(geo.axes[am, arm_b], geo.moments[am, arm_b], self._joint_b[ak], pb, nrm)
+        rate_a = point_rates_at(geo.poses, geo.moments, am, arm_a, self._joint_a[ak], pa, nrm)
+        rate_b = point_rates_at(geo.poses, geo.moments, am, arm_b, self._joint_b[ak], pb, nrm)
         is_self, is_static = ak < ns, ak >= ns + ni
         is_inter = ~is_self & ~is_static
         k = ak[is_self]
@@ -450,7 +450,7 @@ class CellCollision:
         t2, a2, c2 = np.concatenate([t, ct]), np.concatenate([a, ca]), np.concatenate([c, cc])
         pts = np.concatenate([low, np.array(coal_pts, float).reshape(-1, 3)])
         nrms = np.concatenate([floor_n, np.array(coal_nrms, float).reshape(-1, 3)])
-        grad = -point_rates(geo.axes[t2, a2], geo.moments[t2, a2], self.joint[mv][c2], pts, nrms)
+        grad = -point_rates_at(geo.poses, geo.moments, t2, a2, self.joint[mv][c2], pts, nrms)
         kk = c2 * n_other + np.concatenate([np.zeros(len(t), int), 1 + n_static + co])
         (st, sa, sc, so), s_grad = static
         return PairDistances(d_all, (np.concatenate([t2, st]), np.concatenate([a2, sa]),

@@ -106,6 +106,35 @@ def point_rates(axes: np.ndarray, moments: np.ndarray, joint: np.ndarray, point:
     return rate * (np.arange(1, DOF + 1) <= np.asarray(joint)[..., None])
 
 
+def point_rates_at(poses: np.ndarray, moments: np.ndarray, sample: np.ndarray, arm: np.ndarray,
+                   joint: np.ndarray, point: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """``point_rates`` (E, 6) of E points, each on arm ``arm[e]`` at configuration ``sample[e]``
+    of a batch with link poses (M, N, 7, 4, 4) and Plucker moments (M, N, 6, 3): one compiled
+    pass instead of gathering every entry's axes and moments first (the cost's gradients)."""
+    out = np.empty((len(sample), DOF))
+    _point_rates_at(poses, moments, np.ascontiguousarray(sample, np.int64), np.ascontiguousarray(arm, np.int64),
+                    np.ascontiguousarray(joint, np.int64), np.ascontiguousarray(point, float),
+                    np.ascontiguousarray(direction, float), out)
+    return out
+
+
+@kernel("(f8[:, :, :, :, ::1], f8[:, :, :, ::1], i8[::1], i8[::1], i8[::1], f8[:, ::1], f8[:, ::1],"
+        " f8[:, ::1])", fastmath=True)
+def _point_rates_at(poses, moments, sample, arm, joint, point, direction, out) -> None:
+    for e in range(sample.shape[0]):
+        s, a, moved = sample[e], arm[e], joint[e]
+        px, py, pz = point[e, 0], point[e, 1], point[e, 2]
+        dx, dy, dz = direction[e, 0], direction[e, 1], direction[e, 2]
+        mx, my, mz = py * dz - pz * dy, pz * dx - px * dz, px * dy - py * dx  # p x direction
+        for j in range(DOF):
+            if j < moved:  # z_j . (p x direction) - w_j . direction; joint j + 1 is poses' link
+                out[e, j] = (poses[s, a, j + 1, 0, 2] * mx + poses[s, a, j + 1, 1, 2] * my
+                             + poses[s, a, j + 1, 2, 2] * mz
+                             - moments[s, a, j, 0] * dx - moments[s, a, j, 1] * dy - moments[s, a, j, 2] * dz)
+            else:
+                out[e, j] = 0.0
+
+
 def point_jacobian_dot(axes: np.ndarray, origins: np.ndarray, joint: np.ndarray,
                        point: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """``point_rates`` from joint axes and origins (..., 6, 3) instead of Plucker moments."""

@@ -50,6 +50,7 @@ COSTS = {
     "planner.feasibility._axis_distances": 0.6,
     "planner.kernels.add_pair_penalties": 0.55,
     "planner.kinematics._chain": 0.45,
+    "planner.kinematics._point_rates_at": 0.3,
     "planner.collision._capsule_world_kernel": 0.4,
     "planner.geometry._capsule_capsule_batch": 0.3,
     "planner.geometry._closest_batch": 0.2,

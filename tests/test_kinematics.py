@@ -155,6 +155,24 @@ def test_point_jacobian_batched(arm, rng):
                 np.testing.assert_allclose(batched[m, n, k], single, atol=1e-15)
 
 
+def test_point_rates_at_gathers_like_point_rates(arm, rng):
+    """The compiled pass the cost's gradients use: each entry's rates from its configuration's
+    and arm's frames, equal to point_rates on the gathered axes and moments."""
+    from planner.kinematics import cross, point_rates, point_rates_at
+
+    bases = np.array([base_transform(_random_base(rng)) for _ in range(3)])
+    q = _random_q(arm, rng, (4, 3))
+    frames = forward_kinematics(arm, bases, q)
+    moments = cross(frames.axes, frames.origins)  # (4, 3, 6, 3)
+    E = 40
+    sample, which, joint = rng.integers(0, 4, E), rng.integers(0, 3, E), rng.integers(0, 7, E)
+    points, dirs = rng.normal(size=(E, 3)), rng.normal(size=(E, 3))
+    got = point_rates_at(frames.poses, np.ascontiguousarray(moments), sample, which, joint, points, dirs)
+    want = point_rates(frames.axes[sample, which], moments[sample, which], joint, points, dirs)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.all(got[joint == 0] == 0) and np.all(got[np.arange(6)[None] >= joint[:, None]] == 0)
+
+
 @pytest.mark.parametrize("joint", [1, 3, 6])
 def test_point_jacobian_matches_finite_differences(arm, rng, joint):
     # Independent of pinocchio: move the joints, watch the point.
