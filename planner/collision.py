@@ -89,11 +89,16 @@ class _Geometry:
     mid: np.ndarray
     poses: np.ndarray  # (M, N, 7, 4, 4) link poses (their z: the joint axes)
     moments: np.ndarray  # (M, N, 6, 3) axis x origin (Plucker moments)
-    link_pose: np.ndarray  # (M, N, C, 4, 4)
+    capsule_joint: np.ndarray  # (C,) the link each capsule is on
     gradients: bool
     threshold: float  # gradients below this distance
     exact_below: float  # exact distances below this bounding-sphere gap
     times: np.ndarray | None = None  # (M,) s: when each configuration is (moving spheres; None: 0)
+
+    @cached_property
+    def link_pose(self) -> np.ndarray:
+        """(M, N, C, 4, 4) each capsule's link pose (a copy: only the coal obstacles need it)."""
+        return self.poses[:, :, self.capsule_joint]
 
 
 class CellCollision:
@@ -329,7 +334,7 @@ class CellCollision:
         threshold = np.inf if active_below is None else active_below
         frames = self.frames(q)
         w0, w1, mid, moments = capsule_world(frames.poses, self.joint, self.p0, self.p1)
-        geo = _Geometry(w0, w1, mid, frames.poses, moments, frames.poses[:, :, self.joint],
+        geo = _Geometry(w0, w1, mid, frames.poses, moments, self.joint,
                         gradients, threshold, exact_below,
                         None if times is None else np.asarray(times, float).reshape(-1))
         groups = self._capsule_groups(geo)
