@@ -363,3 +363,29 @@ def test_a_session_replans_like_a_fresh_solve_and_keeps_its_models(running, cros
         assert kept.success and fresh.success
         assert np.array_equal(kept.plan.q, fresh.plan.q) and np.array_equal(kept.plan.qdd, fresh.plan.qdd)
     assert session.models.built == 1 and session.models.reused == 1
+
+
+def test_a_splice_stream_reuses_the_running_streams_segments_bit_for_bit(running, cross):
+    """prepare_splice with the running plan's interpolator and table: the segments and
+    commands before the splice's are taken from them, and the whole table is the one computed
+    from scratch, row for row; an interpolator of another plan is not reused."""
+    from ilqarm_exec.execution.commands import CommandTable
+    from ilqarm_exec.execution.splicing import prepare_splice
+
+    knot = 18
+    world = with_goal(cross, 0, cross.arms[0].goal + 0.2)
+    spliced = replan(running, world, knot).plan
+    limits = cross.robot.limits
+    interp = PlanInterpolator(running, limits, 500.0)
+    table = CommandTable(interp, running.q[-1], limits, running.arm_names)
+    fresh = prepare_splice(spliced, knot, limits, 500.0)
+    reused = prepare_splice(spliced, knot, limits, 500.0, running=(interp, table))
+    assert reused.interp.reused_segments == knot - 1 and fresh.interp.reused_segments == 0
+    assert reused.table.reused_rows == round((knot - 1) * cross.dt * 500) and fresh.table.reused_rows == 0
+    assert np.array_equal(reused.table.rows, fresh.table.rows)
+    assert np.array_equal(reused.interp.segment_jerk, fresh.interp.segment_jerk)
+    # another plan's stream (the splice itself, spliced elsewhere) is not taken
+    other = replan(spliced, with_goal(cross, 1, cross.arms[1].goal - 0.2), knot + 6).plan
+    third = prepare_splice(other, knot + 6, limits, 500.0, running=(interp, table))
+    assert third.interp.reused_segments == 0 and third.table.reused_rows == 0
+    assert np.array_equal(third.table.rows, prepare_splice(other, knot + 6, limits, 500.0).table.rows)

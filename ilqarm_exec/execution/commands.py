@@ -8,6 +8,7 @@ by patching per-arm templates.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Sequence
 
@@ -53,7 +54,11 @@ class CommandTable:
     (ticks, arms, 3, 6) little-endian float64 array (q, qd, qdd per arm), so a tick is only
     "encode + put". Tick i commands t = i / rate; after the last row the arms hold it."""
 
-    def __init__(self, interp: PlanInterpolator, goal_q: np.ndarray, limits, names: Sequence[str]):
+    def __init__(self, interp: PlanInterpolator, goal_q: np.ndarray, limits, names: Sequence[str],
+                 reuse: CommandTable | None = None, reuse_until_s: float = 0.0):
+        """``reuse``, ``reuse_until_s``: the table of a plan whose stream is this one's before
+        plan time ``reuse_until_s`` (a splice: the running plan's, before the segment ending at
+        the splice knot - 1): those rows are copied instead of sampled again."""
         period = interp.period
         n_plan = 0
         while n_plan * period < interp.duration:  # the plan's ticks: t < duration
@@ -63,7 +68,13 @@ class CommandTable:
         while (n_approach - 1) * period < self.approach.duration:  # through the first t >= end
             n_approach += 1
         rows = np.empty((n_plan + n_approach, len(names), 3, DOF), dtype="<f8")
-        for i in range(n_plan):
+        kept = 0
+        if reuse is not None and math.isclose(reuse.period, period) and reuse.rows.shape[1:] == rows.shape[1:]:
+            while kept < min(n_plan, reuse.approach_start) and kept * period < reuse_until_s - 1e-9:
+                kept += 1
+            rows[:kept] = reuse.rows[:kept]
+        self.reused_rows = kept
+        for i in range(kept, n_plan):
             rows[i, :, 0], rows[i, :, 1], rows[i, :, 2] = interp.sample(i * period)
         for j in range(n_approach):
             rows[n_plan + j, :, 0], rows[n_plan + j, :, 1], rows[n_plan + j, :, 2] = \

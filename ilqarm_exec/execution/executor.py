@@ -176,6 +176,7 @@ class Executor:
         self._offer: PreparedSplice | None = None  # handed to the loop (one slot, latest wins)
         self._progress = (False, "", 0.0)  # (streaming, phase, plan time s), written by the loop
         self._running: Plan | None = None
+        self._streamed: tuple | None = None  # (plan, interpolator, table) streaming now, one tuple
         self._result: ExecutionResult | None = None  # of the execution streaming now
         self._hold_reason = ""  # non-empty: the plan clock is held at a standstill
 
@@ -202,6 +203,11 @@ class Executor:
         """(streaming, phase, plan time in s, the plan being streamed), from any thread."""
         streaming, phase, plan_time = self._progress
         return streaming, phase, plan_time, self._running
+
+    def streamed(self) -> tuple[Plan, PlanInterpolator, CommandTable] | None:
+        """(plan, its interpolator, its command table) being streamed, from any thread: what
+        a splice's stream shares up to its knot (``splicing.prepare_splice``)."""
+        return self._streamed
 
     def offer_splice(self, splice: PreparedSplice) -> None:
         """Hand a prepared splice to the running loop (from any thread). The loop swaps it in
@@ -305,12 +311,13 @@ class Executor:
         gc.disable()
         self.link.loop_thread = threading.get_ident()
         self._running, self._offer, self._result = plan, None, result
+        self._streamed = (plan, interp, table)
         self._hold_reason = ""
         try:
             return self._loop(plan, interp, table, goal_q, result)
         finally:
             self._progress = (False, "", self._progress[2])
-            self._running, self._result = None, None
+            self._running, self._result, self._streamed = None, None, None
             offer, self._offer = self._offer, None
             if offer is not None:
                 offer.settle("the execution ended")
@@ -340,6 +347,7 @@ class Executor:
         else:
             stream.table, stream.last = offer.table, len(offer.table) - 1
             self._running = offer.plan
+            self._streamed = (offer.plan, offer.interp, offer.table)
             result.splices += 1
             self._event(result, "splice", f"at knot {offer.knot} ({offer.knot * offer.plan.dt:.2f} s), plan "
                                           f"time {stream.plan_time_s:.3f} s; {offer.detail}".rstrip("; "))

@@ -109,7 +109,13 @@ class PlanInterpolator:
 
     def __init__(self, plan: Plan, limits: LimitsArg = None, rate_hz: float = DEFAULT_RATE_HZ,
                  *, smooth: bool = True, check: bool = True,
-                 tolerance: float = DEFAULT_DURATION_TOLERANCE):
+                 tolerance: float = DEFAULT_DURATION_TOLERANCE,
+                 reuse: PlanInterpolator | None = None, reuse_segments: int = 0):
+        """``reuse``, ``reuse_segments``: an interpolator of a plan whose first
+        ``reuse_segments`` + 1 knots (positions, velocities, knot accelerations) are this
+        plan's (a splice: the running plan's), at the same limits and smoothing: those
+        segments are taken from it instead of being solved again (ValueError if the knots
+        differ)."""
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"control rate must be a positive number of Hz, got {rate_hz}")
         start = time.perf_counter()
@@ -135,16 +141,21 @@ class PlanInterpolator:
         inp.control_interface = ruckig.ControlInterface.Position
         inp.synchronization = ruckig.Synchronization.Time
         inp.minimum_duration = self.dt
+        self.smooth = smooth
         least = _LeastJerk() if smooth else None
         self.segment_jerk = np.zeros((self.steps, n, DOF))
         self._segments: list[list[ruckig.Trajectory]] = []
         end_error = 0.0
+        kept = self._reusable(reuse, reuse_segments, smooth)
+        if kept:
+            self.segment_jerk[:kept] = reuse.segment_jerk[:kept]
+            end_error = reuse.max_knot_error
         for a in range(n):
             lim = self.limits[a]
             set_limits(inp, lim)
             ql, vl, al = self.q[:, a].tolist(), self.qd[:, a].tolist(), self.knot_acc[:, a].tolist()
-            row = []
-            for k in range(self.steps):
+            row = list(reuse._segments[a][:kept]) if kept else []
+            for k in range(kept, self.steps):
                 state = (ql[k], vl[k], al[k], ql[k + 1], vl[k + 1], al[k + 1])
                 jerk = least.jerks(*state, lim, self.dt) if least else lim.jerk.tolist()
                 inp.max_jerk = jerk
@@ -168,7 +179,24 @@ class PlanInterpolator:
                 row.append(traj)
             self._segments.append(row)
         self.max_knot_error = end_error  # Ruckig's end state vs the next knot (rad, rad/s)
+        self.reused_segments = kept
         self.build_time_s = time.perf_counter() - start
+
+    def _reusable(self, reuse: PlanInterpolator | None, segments: int, smooth: bool) -> int:
+        """How many leading segments ``reuse`` shares with this plan (``__init__``)."""
+        if reuse is None or segments <= 0:
+            return 0
+        segments = min(segments, self.steps, reuse.steps)
+        k = segments + 1  # the knots those segments join
+        same = (reuse.arm_names == self.arm_names and math.isclose(reuse.dt, self.dt, abs_tol=1e-12)
+                and len(reuse.limits) == len(self.limits) and reuse.smooth == smooth
+                and all(np.array_equal(getattr(x, f), getattr(y, f)) for x, y in zip(reuse.limits, self.limits)
+                        for f in ("position_lower", "position_upper", "velocity", "acceleration", "jerk"))
+                and np.array_equal(reuse.q[:k], self.q[:k]) and np.array_equal(reuse.qd[:k], self.qd[:k])
+                and np.array_equal(reuse.knot_acc[:k], self.knot_acc[:k]))
+        if not same:
+            raise ValueError(f"the interpolator to reuse does not share this plan's first {segments} segments")
+        return segments
 
     # --- sampling ---------------------------------------------------------------------------
     @property

@@ -26,6 +26,7 @@ class PreparedSplice:
     plan: Plan
     knot: int
     table: CommandTable
+    interp: PlanInterpolator
     goal_q: np.ndarray
     swap_before_s: float  # plan time (s): the segment ending at knot - 1 ends here
     detail: str = ""
@@ -37,12 +38,22 @@ class PreparedSplice:
         self.taken.set()
 
 
-def prepare_splice(plan: Plan, knot: int, limits, rate_hz: float, detail: str = "") -> PreparedSplice:
+def prepare_splice(plan: Plan, knot: int, limits, rate_hz: float, detail: str = "",
+                   running: tuple[PlanInterpolator, CommandTable] | None = None) -> PreparedSplice:
     """Check the spliced ``plan`` with Ruckig and compute its whole stream (PlanRejected when it
-    violates the limits: a spliced plan cannot be retimed without moving the splice)."""
+    violates the limits: a spliced plan cannot be retimed without moving the splice).
+    ``running``: the running plan's interpolator and table (``Executor.streamed``): the segments
+    and commands before the splice's are theirs (the same, bit for bit), only the rest is
+    computed."""
     if not 2 <= knot <= plan.steps:
         raise ValueError(f"splice knot {knot} outside 2..{plan.steps}")
-    interp = PlanInterpolator(plan, limits, rate_hz)
+    old_interp, old_table = running if running is not None else (None, None)
+    shared = knot - 1  # segments 0 .. knot - 2 end at or before knot - 1: the running plan's
+    try:
+        interp = PlanInterpolator(plan, limits, rate_hz, reuse=old_interp, reuse_segments=shared)
+    except ValueError:  # not the plan it was spliced from (the executor swapped meanwhile)
+        interp, old_table = PlanInterpolator(plan, limits, rate_hz), None
     goal = plan.goal if plan.goal is not None else plan.q[-1]
-    table = CommandTable(interp, np.asarray(goal, float), limits, plan.arm_names)
-    return PreparedSplice(plan, knot, table, np.asarray(goal, float), (knot - 1) * plan.dt, detail)
+    table = CommandTable(interp, np.asarray(goal, float), limits, plan.arm_names,
+                         reuse=old_table if interp.reused_segments else None, reuse_until_s=shared * plan.dt)
+    return PreparedSplice(plan, knot, table, interp, np.asarray(goal, float), (knot - 1) * plan.dt, detail)
