@@ -47,7 +47,7 @@ from .problem import Problem
 from .robot import DOF
 from .solver import ILQGameSolver, PlannerOptions, state_change_controls
 from .states import check_states, minimum_duration
-from .validate import CellValidator, ValidationReport
+from .validate import COLLISION_ISSUE, CellValidator, ValidationReport
 
 SEGMENTS_AHEAD = 2  # the splice knot is at least this many knots after the executing segment's start
 
@@ -265,7 +265,9 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
     static = dataclasses.replace(world, obstacles=tuple(o for o in world.obstacles if o not in moving),
                                  clearance=min(world.clearance + margin, 0.2), warnings=())
     report = prefix_report(running, static, from_knot, to_knot, models)
-    out = AheadReport(report.collision_free, report.min_distance, list(report.issues))
+    # (a piece of a plan does not end at its goal, at rest: only its collisions are issues here)
+    out = AheadReport(report.collision_free, report.min_distance,
+                      [i for i in report.issues if i.startswith(COLLISION_ISSUE)])
     if not moving:
         return out
 

@@ -40,6 +40,9 @@ NEAR_END_RAD = 0.2  # rad (every joint): "near" a start or goal that is inside t
 END_TOLERANCE = 0.001  # m: how much closer than at the end itself the plan may come there
 
 
+COLLISION_ISSUE = "collision at"  # how a collision issue of ``ValidationReport.issues`` starts
+
+
 @dataclass
 class ValidationReport:
     valid: bool
@@ -301,7 +304,7 @@ class CellValidator:
         collision_free = hit is None
         group = hit[2] if hit is not None else ""
         if hit is not None:
-            issues.append(f"collision at t = {hit[0]:.3f} s: {hit[1]} (clearance {self.clearance} m)")
+            issues.append(f"{COLLISION_ISSUE} t = {hit[0]:.3f} s: {hit[1]} (clearance {self.clearance} m)")
         return ValidationReport(
             valid=collision_free and within and at_goal and at_rest,
             collision_free=collision_free, within_limits=within, at_goal=at_goal,

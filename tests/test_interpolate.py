@@ -213,3 +213,18 @@ def test_planner_plan_interpolates():
     assert_within_limits(q, qd, qdd, 500.0)
     np.testing.assert_array_equal(q[::50], result.q)
     assert math.isclose(times[-1], result.duration)
+
+
+def test_final_approach_from_a_plan_end_with_rounding_residue():
+    """A re-solved plan ended at its goal up to rounding (1e-17 rad off, 3e-16 rad/s): Ruckig's
+    time synchronization failed on it (in a crossing-obstacle run: the splice was dropped and
+    the online checks stopped); such residue is zero, the approach ends at once, at the goal."""
+    q = np.array([[2.342, -1.9, 1.9, -1.571, -1.571, 9.540979117872439e-18]] * 2)
+    qd = np.array([[-5.551115123125783e-17, 3.33066907387547e-16, 0.0, 1.387778780781446e-16,
+                    -1.040834085586084e-17, -1.387778780781446e-17]] * 2)
+    goal = q.copy()
+    goal[:, 5] = 0.0
+    approach = final_approach(q, qd, np.zeros((2, 6)), goal, default_limits())
+    assert approach.duration == pytest.approx(0.0, abs=1e-9)
+    end = approach.final_state()
+    assert np.array_equal(end[0], goal) and np.all(end[1] == 0)

@@ -47,6 +47,7 @@ from .check import (
 DEFAULT_RATE_HZ = 500.0
 RATES_HZ = (500.0, 125.0)
 KNOT_SNAP_S = 1e-9  # a sample time this close to a knot returns the knot state itself
+NEGLIGIBLE = 1e-12  # rad, rad/s, rad/s^2: rounding, taken as zero by the final approach
 _OK = (ruckig.Result.Working, ruckig.Result.Finished)
 
 
@@ -375,6 +376,10 @@ def final_approach(q, qd, qdd, goal_q, limits: LimitsArg = None,
             j = int(np.argmax(bad))
             raise ValueError(f"goal of {names[a]} {UR_JOINT_NAMES[j]} {goal[a, j]:.4f} rad is "
                              f"outside the position limits")
+    # Ruckig's time synchronization fails on a joint that is at its goal up to rounding with a
+    # velocity of rounding size (a plan's end: 1e-17 rad, 3e-16 rad/s): such values are zero.
+    q = np.where(np.abs(q - goal) < NEGLIGIBLE, goal, q)
+    qd, qdd = (np.where(np.abs(x) < NEGLIGIBLE, 0.0, x) for x in (qd, qdd))
     zero = [0.0] * DOF
     inputs = [dict(current_position=q[a].tolist(), current_velocity=qd[a].tolist(),
                    current_acceleration=qdd[a].tolist(), target_position=goal[a].tolist(),

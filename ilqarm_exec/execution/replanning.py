@@ -146,7 +146,10 @@ class Replanner:
                 streaming, phase, _, _ = self.executor.progress()
                 moving = self._moving()
                 if streaming and phase == "plan" and (moving or self._held_since is not None):
-                    self.check()  # (static obstacles: every update was checked when it came)
+                    try:
+                        self.check()  # (static obstacles: every update was checked when it came)
+                    except Exception as exc:  # noqa: BLE001 - told, and the checks go on
+                        self._event("resolve", f"online check failed: {type(exc).__name__}: {exc}")
         self._online = threading.Thread(target=loop, name="ilqarm-replan-online", daemon=True)
         self._online.start()
 
@@ -263,6 +266,10 @@ class Replanner:
                 break
             except PlanRejected as exc:
                 rejected = exc
+            except ValueError as exc:  # a stream Ruckig cannot compute (the final approach)
+                return self._unsafe_or_keep(running, world, now_knot, knot,
+                                            f"the spliced plan's stream could not be computed: {exc}",
+                                            time.perf_counter() - started, info)
             if self.executor.progress()[2] + self.expected_s() > (knot - 1) * running.dt:
                 break  # no time for another try before the splice knot
         if prepared is None:
