@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .collision import CellCollision
+from .collision import CellCollision, capsule_world
 from .compiled import kernel
-from .kinematics import chain_reach, transform_points
+from .kinematics import chain_reach
 from .problem import Problem
 from .robot import DOF
 
@@ -111,10 +111,8 @@ class CellValidator:
         """
         cell = self.cell
         frames = cell.frames(q[:-1])
-        poses = frames.poses[:, :, cell.joint]
-        lever = _levers(np.ascontiguousarray(transform_points(poses, cell.p0)),
-                        np.ascontiguousarray(transform_points(poses, cell.p1)),
-                        np.ascontiguousarray(frames.origins), np.ascontiguousarray(frames.axes),
+        end0, end1, _, _ = capsule_world(frames.poses, cell.joint, cell.p0, cell.p1)  # (compiled)
+        lever = _levers(end0, end1, np.ascontiguousarray(frames.origins), np.ascontiguousarray(frames.axes),
                         cell.joint.astype(np.int64))
         moving = np.arange(1, DOF + 1)[None, :] <= cell.joint[:, None]  # (C, 6)
         # downstream slack for joint j: sum over joints k > j of path_k * chain reach_k
