@@ -7,6 +7,8 @@ import os
 import signal
 import subprocess
 import time
+from collections import defaultdict
+from pathlib import Path
 
 
 def end_process(proc: subprocess.Popen, timeout: float = 5.0, resume: bool = False) -> None:
@@ -37,3 +39,25 @@ def wait_for(predicate, timeout: float, what: str):
             return value
         time.sleep(0.002)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def rrd_rows(path: Path) -> dict[str, dict]:
+    """entity -> {"rows": temporal rows, "static": static rows, "timelines": {name: [values]},
+    "columns": set of component columns}, read back with rerun.chunk.RrdReader."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict] = defaultdict(lambda: {"rows": 0, "static": 0, "timelines": defaultdict(list),
+                                                "columns": set()})
+    for chunk in RrdReader(path).stream().to_chunks():
+        e = out[chunk.entity_path]
+        batch = chunk.to_record_batch()
+        e["columns"] |= set(batch.schema.names)
+        if chunk.is_static:
+            e["static"] += chunk.num_rows
+            continue
+        e["rows"] += chunk.num_rows
+        for name in chunk.timeline_names:
+            col = batch.column(name)  # sequence: int64; duration / timestamp: int64 ns
+            e["timelines"][name] += col.cast(pa.int64()).to_pylist()
+    return out

@@ -24,6 +24,7 @@ from ilqarm_exec.recording import ros2_msgs as M
 from ilqarm_exec.recording.reader import mcap_statistics, read_run
 from ilqarm_exec.recording.recorder import RunRecorder
 from ilqarm_exec.recording.scene import UR_JOINTS, LinkFrames, scene_from_problem
+from tests.support import rrd_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 CROSS = ROOT / "configs" / "problems" / "dual_ur5e_cross.toml"
@@ -46,28 +47,6 @@ def only_run(log_dir: Path) -> Path:
     runs = [p.parent for p in log_dir.rglob("run.mcap")]
     assert len(runs) == 1, runs
     return runs[0]
-
-
-def rrd_rows(path: Path) -> dict[str, dict]:
-    """entity -> {"rows": temporal rows, "static": static rows, "timelines": {name: [values]},
-    "columns": set of component columns}, read back with rerun.chunk.RrdReader."""
-    import pyarrow as pa
-    from rerun.chunk import RrdReader
-
-    out: dict[str, dict] = defaultdict(lambda: {"rows": 0, "static": 0, "timelines": defaultdict(list),
-                                                "columns": set()})
-    for chunk in RrdReader(path).stream().to_chunks():
-        e = out[chunk.entity_path]
-        batch = chunk.to_record_batch()
-        e["columns"] |= set(batch.schema.names)
-        if chunk.is_static:
-            e["static"] += chunk.num_rows
-            continue
-        e["rows"] += chunk.num_rows
-        for name in chunk.timeline_names:
-            col = batch.column(name)  # sequence: int64; duration / timestamp: int64 ns
-            e["timelines"][name] += col.cast(pa.int64()).to_pylist()
-    return out
 
 
 def check_rrd_with_cli(path: Path) -> str:

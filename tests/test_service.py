@@ -345,6 +345,30 @@ def test_a_world_update_re_solves_the_running_run_and_is_recorded(service):
     kinds = [e["kind"] for e in summary["events"]]
     # the bad update: refused (a "resolve" event only); the good one: update, splice, resolve
     assert (kinds.count("update"), kinds.count("splice"), kinds.count("resolve")) == (1, 1, 2), kinds
+    # the re-solved plan is recorded beside the one the run started with, at its splice's time,
+    # and drawn in Rerun from then on
+    from ilqarm_exec.recording import ros2_msgs as M
+    from tests.support import rrd_rows
+
+    data = read_run(Path(last["run_dir"]))
+    started, spliced = data.get(M.TOPIC_PLAN), data.get(M.TOPIC_SPLICED)
+    assert len(started) == 1 and len(spliced) == 1
+    first, new = started[0][1], spliced[0][1]
+    knot = int(new.route.split("@")[1].split(":")[0])
+    splice_t = next(e["t_s"] for e in summary["events"] if e["kind"] == "splice")
+    assert abs(M.stamp_to_s(new.header.stamp) - splice_t) < 1.0
+    shape = (new.knots, new.arms, new.dof)
+    assert np.array_equal(np.reshape(new.q, shape)[:knot + 1],
+                          np.reshape(first.q, (first.knots, first.arms, first.dof))[:knot + 1])
+    assert np.allclose(np.reshape(new.q, shape)[-1, 1], goal_a1, atol=0.05)
+    from ilqarm_exec.recording.rerun_view import make_rrd
+
+    rrd = Path(last["run_dir"]) / "replay.rrd"  # (the service records MCAP only; `ilqarm replay` draws it)
+    made = make_rrd(Path(last["run_dir"]) / "run.mcap", rrd)
+    assert made["ok"] and made["spliced_plans"] == 1, made
+    rows = rrd_rows(rrd)
+    for arm in ("a0", "a1"):
+        assert len(rows[f"/plan/in_force/{arm}/flange_path"]["timelines"]["exec_time"]) == 2  # start, splice
     back = client.run(toward_the_other_end(), from_measured=True, timeout=120)
     assert back["outcome"] == "succeeded", back
 

@@ -204,6 +204,12 @@ class Executor:
         streaming, phase, plan_time = self._progress
         return streaming, phase, plan_time, self._running
 
+    def record_spliced_plan(self, plan: Plan) -> None:
+        """A plan the loop has spliced in, to the observer (from the thread that offered it)."""
+        on_spliced = getattr(self.observer, "on_spliced_plan", None)
+        if on_spliced is not None:
+            on_spliced(plan)
+
     def streamed(self) -> tuple[Plan, PlanInterpolator, CommandTable] | None:
         """(plan, its interpolator, its command table) being streamed, from any thread: what
         a splice's stream shares up to its knot (``splicing.prepare_splice``)."""

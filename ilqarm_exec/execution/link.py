@@ -41,7 +41,8 @@ class ExecutionObserver(Protocol):
     def on_state(self, report: JointStateReport, recv_ns: int) -> None: ...
 
     # optional: ``on_check(report: CheckReport)`` is called, when present, with every check
-    # report the executor acts on (the start check, and the report of a rejected plan)
+    # report the executor acts on (the start check, and the report of a rejected plan);
+    # ``on_spliced_plan(plan: Plan)``, with every re-solved plan spliced in (not from the loop)
 
 
 STATE_QUEUE = 4096  # state reports kept between two drains (the oldest dropped beyond)

@@ -72,6 +72,7 @@ ONLINE_PERIOD_S = 0.1  # s between two online checks (10 Hz)
 HOLD_KNOTS = 3  # the plan the arms still cover while a hold ramps the clock down (0.3 s at dt 0.1)
 MAX_HOLD_S = 30.0  # s: a hold longer than this becomes the synchronized stop
 START_WAIT_S = 2.0  # s: an update that comes while the motion is being started waits this long
+WORKER_WAIT_S = 30.0  # s: an update that comes while the re-solve worker loads its kernels waits this long
 
 
 @dataclass
@@ -201,6 +202,11 @@ class Replanner:
             return ReplanOutcome("refused", str(exc), bad_field=exc.field)
         self._event("update", update.describe())
         self.world, self.world_t = world, arrived  # the world changed, whatever becomes of the plan
+        if not self.worker.ready:  # (started with the motion: an early update waits for it, so that
+            try:                   # the splice knot is chosen knowing where the arms are then)
+                self.worker.wait_ready(WORKER_WAIT_S)
+            except (TimeoutError, WorkerError) as exc:
+                return ReplanOutcome("kept", f"the re-solve worker is not ready ({exc or 'timed out'}): world updated")
         deadline = time.monotonic() + START_WAIT_S  # an update racing the motion's start waits for it
         while not (progress := self.executor.progress())[0] and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -284,6 +290,7 @@ class Replanner:
         if prepared.verdict != "spliced":
             return self._unsafe_or_keep(running, world, now_knot, knot, f"splice {prepared.verdict}",
                                         solve_s, info, verdict="late")
+        self.executor.record_spliced_plan(prepared.plan)
         if self._held_since is not None:  # the new plan goes around: move on
             self._release("a re-solved plan goes around")
         return ReplanOutcome("spliced", f"at knot {knot}: {what}", knot, solve_s, prepare_s,

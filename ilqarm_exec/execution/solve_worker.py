@@ -113,6 +113,11 @@ class SolveWorker:
             raise WorkerError(value)
         return value
 
+    @property
+    def ready(self) -> bool:
+        """Every kernel loaded (``wait_ready`` has returned once)."""
+        return self._ready
+
     def wait_ready(self, timeout: float = START_TIMEOUT_S) -> None:
         """Until the worker has loaded every kernel (compiling them on a cold cache)."""
         if not self._ready:

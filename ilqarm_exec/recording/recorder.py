@@ -152,6 +152,11 @@ class RunRecorder:
     def record_plan(self, plan) -> None:
         self._put(("plan", time.monotonic_ns(), plan))
 
+    def on_spliced_plan(self, plan) -> None:
+        """A re-solved plan the executor has just spliced in (``/ilqarm/plan/spliced``, stamped
+        with the execution time; the plan the execution started with stays ``/ilqarm/plan``)."""
+        self._put(("spliced", time.monotonic_ns(), plan))
+
     def on_check(self, report) -> None:
         self._put(("check", time.monotonic_ns(), report))
 

@@ -274,6 +274,7 @@ SCHEMAS: dict[str, str] = {
 TOPIC_PROBLEM = "/ilqarm/problem"
 TOPIC_ITERATION = "/ilqarm/planner/iteration"
 TOPIC_PLAN = "/ilqarm/plan"
+TOPIC_SPLICED = "/ilqarm/plan/spliced"  # every re-solved plan spliced in while moving (issue 16)
 TOPIC_CHECK = "/ilqarm/execution/check"
 TOPIC_EVENTS = "/ilqarm/execution/events"
 TOPIC_TRACKING = "/ilqarm/execution/tracking_error"

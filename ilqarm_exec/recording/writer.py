@@ -190,6 +190,10 @@ class WriterCore:
             self._write(M.TOPIC_PROBLEM, "ilqarm_msgs/msg/Problem", msg, t)
         elif kind == "plan":
             self._handle_plan(*item[1:])
+        elif kind == "spliced":
+            _, t, plan = item
+            at = self._exec_t(t) if self._exec_origin_ns is not None else 0.0
+            self._write(M.TOPIC_SPLICED, "ilqarm_msgs/msg/Plan", dict(plan_message(plan), header=M.header(at)), t)
         elif kind == "check":
             _, t, msg = item
             msg = dict(msg, header=M.header(self._exec_t(t) if self._exec_origin_ns is not None else 0.0))

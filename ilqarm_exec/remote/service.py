@@ -157,9 +157,10 @@ class _JobObserver:
         if self.recorder is not None:
             self.recorder.on_state(report, recv_ns)
 
-    def on_check(self, report) -> None:
-        if self.recorder is not None:
-            self.recorder.on_check(report)
+    def __getattr__(self, name: str):  # the recorder's optional hooks, when there is a recorder
+        if name in ("on_check", "on_spliced_plan") and self.__dict__.get("recorder") is not None:
+            return getattr(self.recorder, name)
+        raise AttributeError(name)
 
 
 class Service:
