@@ -27,7 +27,7 @@ import coal
 import numpy as np
 
 from .compiled import kernel
-from .geometry import capsule_capsule, capsule_pairs
+from .geometry import capsule_capsule, capsule_pairs, closest_point_segment, floor_and_static
 from .kinematics import Frames, axis_reach_bounds, forward_kinematics, point_rates_at, transform_points
 from .robot import DOF, base_transform
 
@@ -136,7 +136,8 @@ class CellCollision:
                 self.joint[c] = cap.joint
         self.moving = np.nonzero(self.joint > 0)[0]
         # moving capsules' radii (N, Cm); -inf in the slots an arm does not fill: floor distance +inf
-        self._moving_radius_or_inf = np.where(self.valid[:, self.moving], self.radius[:, self.moving], -np.inf)
+        self._moving_radius_or_inf = np.ascontiguousarray(  # (C order: the compiled floor pass's type)
+            np.where(self.valid[:, self.moving], self.radius[:, self.moving], -np.inf))
         self.static = np.nonzero(self.joint == 0)[0]
         # self pairs: the union over the arms; self_valid (N, K) says which an arm has
         pair_keys = [np.asarray(m.self_pairs, dtype=np.int64).reshape(-1, 2) @ np.array([C, 1])
@@ -366,7 +367,7 @@ class CellCollision:
         d_static = d[:, ns + ni:].reshape(m, n, cm, n_static)
         if not geo.gradients:
             return (PairDistances(d_self), PairDistances(d_inter),
-                    self._env(geo, d_static, None))
+                    self._env(geo, d_static, None, (d, ns + ni)))
         am, ak = act_m[:count], act_k[:count]
         pa, pb, nrm = pa[:count], pb[:count], nrm[:count]
         arm_a, arm_b = self._arm_a[ak], self._arm_b[ak]
@@ -383,21 +384,17 @@ class CellCollision:
         k = ak[is_static] - ns - ni
         static = ((am[is_static], k // (cm * n_static), (k // n_static) % cm, k % n_static),
                   -rate_a[is_static])
-        return self_, inter, self._env(geo, d_static, static)
+        return self_, inter, self._env(geo, d_static, static, (d, ns + ni))
 
-    def _env(self, geo: _Geometry, d_static: np.ndarray,
-             static: tuple[tuple, np.ndarray] | None) -> PairDistances:
+    def _env(self, geo: _Geometry, d_static: np.ndarray, static: tuple[tuple, np.ndarray] | None,
+             d_pairs: tuple[np.ndarray, int]) -> PairDistances:
         """Moving capsules against the floor, the static capsules (distances ``d_static``
         (M, N, Cm, S) and, with gradients, the active entries and their gradients ``static``,
-        both from ``_capsule_groups``) and the coal obstacles. Entry k of an arm is moving
-        capsule k // n_other against other thing k % n_other (``env_others``' order)."""
+        both from ``_capsule_groups``; ``d_pairs``: all pair distances (M, K) and where the static
+        ones start) and the coal obstacles. Entry k of an arm is moving capsule k // n_other
+        against other thing k % n_other (``env_others``' order)."""
         mv = self.moving
         m, n_arms, cm = geo.w0.shape[0], geo.w0.shape[1], len(mv)
-
-        # Floor: the lower end of the axis, normal pointing down. Always exact (cheap); only
-        # the heights are needed here, the witness points only for the active entries.
-        z0, z1 = geo.w0[:, :, mv, 2], geo.w1[:, :, mv, 2]  # (M, N, Cm)
-        d_floor = (np.minimum(z0, z1) - self._moving_radius_or_inf)[..., None]
 
         # Boxes and cylinders through coal, behind a bounding-sphere broad phase.
         k = len(self.coal_obstacles)
@@ -435,9 +432,15 @@ class CellCollision:
             cl, d_mov = _points_to_axes(geo.w0[:, :, mv], geo.w1[:, :, mv], centres)  # (M, N, Cm, S, 3)
             d_mov = d_mov - self.radius[:, mv][None, :, :, None] - self._mov_r
             d_mov[:, ~self.valid[:, mv]] = np.inf
+        # floor (lower axis end, normal down: exact) and static columns, active floor entries: compiled
         n_static = d_static.shape[-1]
         n_other = 1 + n_static + k + n_mov
-        d_all = np.concatenate([d_floor, d_static, d_coal, d_mov], axis=-1).reshape(m, n_arms, -1)
+        d_all = np.empty((m, n_arms, cm, n_other))
+        floor_act, low = np.empty((m * n_arms * cm, 3), np.int64), np.empty((m * n_arms * cm, 3))
+        n_floor = floor_and_static(geo.w0, geo.w1, mv, self._moving_radius_or_inf, *d_pairs,
+                                   float(geo.threshold) if geo.gradients else -np.inf, d_all, floor_act, low)
+        d_all[..., 1 + n_static:1 + n_static + k], d_all[..., 1 + n_static + k:] = d_coal, d_mov
+        d_all = d_all.reshape(m, n_arms, -1)
         if not geo.gradients:
             return PairDistances(d_all)
         if n_mov:  # the active ones join the coal entries (a witness point and a normal each)
@@ -448,9 +451,8 @@ class CellCollision:
                 coal_pts.append(cl[t, a, c, j] + self.radius[a, mv[c]] * nrm)
                 coal_nrms.append(nrm)
         # Floor and coal entries: gradients here; static entries: from the compiled pass.
-        t, a, c, _ = np.nonzero(d_floor < geo.threshold)
-        floor_n = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (len(t), 3))
-        low = np.where((z0[t, a, c] <= z1[t, a, c])[:, None], geo.w0[t, a, mv[c]], geo.w1[t, a, mv[c]])
+        t, a, c = floor_act[:n_floor].T
+        floor_n, low = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (n_floor, 3)), low[:n_floor]
         ct, ca, cc, co = np.array(coal_act, dtype=int).reshape(-1, 4).T
         t2, a2, c2 = np.concatenate([t, ct]), np.concatenate([a, ca]), np.concatenate([c, cc])
         pts = np.concatenate([low, np.array(coal_pts, float).reshape(-1, 3)])
@@ -513,7 +515,8 @@ class CellCollision:
             j = other[mov] - 1 - n_static - n_coal
             t = np.zeros(int(mov.sum())) if times is None else np.asarray(times, float)[rows[mov]]
             centres = self._mov_c0[j] + self._mov_v[j] * t[:, None]
-            d[mov] = _point_segment(centres, p0[mov], p1[mov]) - r[mov] - self._mov_r[j]
+            near = closest_point_segment(p0[mov], p1[mov], centres)
+            d[mov] = np.linalg.norm(centres - near, axis=-1) - r[mov] - self._mov_r[j]
         req, res = self._request, self._result
         tf = coal.Transform3s()
         for e in np.nonzero((other > n_static) & ~mov)[0]:
@@ -630,21 +633,9 @@ def _coal_shape(obs: Obstacle) -> coal.CollisionGeometry:
     if obs.type == "cylinder":
         return coal.Cylinder(float(obs.radius), float(obs.length))
     return coal.Sphere(float(obs.radius))
-
-
-def _point_segment(c: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """Distances (...,) of points c to segments p0-p1 (..., 3)."""
-    seg = p1 - p0
-    s = np.clip(np.sum((c - p0) * seg, axis=-1) / np.maximum(np.sum(seg * seg, axis=-1), 1e-18), 0.0, 1.0)
-    return np.linalg.norm(c - (p0 + s[..., None] * seg), axis=-1)
-
-
 def _points_to_axes(w0: np.ndarray, w1: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closest points (M, N, C, S, 3) on the axes w0-w1 (M, N, C, 3) to the centres (M, S, 3),
     and their distances (M, N, C, S)."""
-    a, b = w0[:, :, :, None], w1[:, :, :, None]
     c = centres[:, None, None]
-    seg = b - a
-    s = np.clip(np.sum((c - a) * seg, axis=-1) / np.maximum(np.sum(seg * seg, axis=-1), 1e-18), 0.0, 1.0)
-    closest = a + s[..., None] * seg
+    closest = closest_point_segment(w0[:, :, :, None], w1[:, :, :, None], c)
     return closest, np.linalg.norm(c - closest, axis=-1)

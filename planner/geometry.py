@@ -209,3 +209,37 @@ def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, s
                 act_m[n], act_k[n] = m, k
                 n += 1
     return n
+
+
+@kernel("(f8[:, :, :, ::1], f8[:, :, :, ::1], i8[::1], f8[:, ::1], f8[:, ::1], i8, f8, f8[:, :, :, ::1],"
+        " i8[:, ::1], f8[:, ::1])")
+def floor_and_static(w0: np.ndarray, w1: np.ndarray, moving: np.ndarray, radius_or_inf: np.ndarray,
+                     d: np.ndarray, first: int, threshold: float, d_all: np.ndarray, active: np.ndarray,
+                     low: np.ndarray) -> int:
+    """The first columns of the environment distances (``CellCollision``), in one pass over
+    configurations m, arms n and moving capsules c: d_all[m, n, c, 0] = the floor distance of
+    capsule ``moving[c]`` (its lower axis end's height minus its radius; ``radius_or_inf`` is
+    -inf where an arm does not fill the slot: +inf), d_all[m, n, c, 1:1 + S] = d_static[m, n,
+    c] (the columns of the pair distances ``d`` (M, K) from ``first`` on, arm-, capsule-,
+    static-major); the floor entries closer than ``threshold`` as (m, n, c) rows of ``active``,
+    with their lower axis ends in ``low``. Returns how many. (No fastmath: the infinities are
+    meant.)"""
+    M, N, Cm = d_all.shape[0], d_all.shape[1], d_all.shape[2]
+    S = (d.shape[1] - first) // (N * Cm)
+    e = 0
+    for i in range(M):
+        for a in range(N):
+            for c in range(Cm):
+                k = moving[c]
+                z0, z1 = w0[i, a, k, 2], w1[i, a, k, 2]
+                floor = min(z0, z1) - radius_or_inf[a, c]
+                d_all[i, a, c, 0] = floor
+                row = first + (a * Cm + c) * S
+                for s in range(S):
+                    d_all[i, a, c, 1 + s] = d[i, row + s]
+                if floor < threshold:
+                    active[e, 0], active[e, 1], active[e, 2] = i, a, c
+                    for x in range(3):
+                        low[e, x] = w0[i, a, k, x] if z0 <= z1 else w1[i, a, k, x]
+                    e += 1
+    return e

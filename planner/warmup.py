@@ -54,6 +54,7 @@ COSTS = {
     "planner.collision._capsule_world_kernel": 0.4,
     "planner.geometry._capsule_capsule_batch": 0.3,
     "planner.geometry._closest_batch": 0.2,
+    "planner.geometry.floor_and_static": 0.3,
 }
 # A worker's imports and numba's first compile in a process, and loading the other worker's
 # kernels at the end. Measured total on that machine: 9-10 s quiet, 13-16 s when its host is busy.
