@@ -187,6 +187,13 @@ class Replanner:
         """Apply an update (a decoded JSON object or a parsed ``WorldUpdate``) and act on it.
         Its obstacles are where they were when it arrived (it may wait for a re-solve)."""
         arrived = time.monotonic()
+        if not self.worker.ready:
+            # started with the motion: an early update waits for it (not holding the lock: the
+            # online checks go on), so that the splice knot is chosen where the arms are then
+            try:
+                self.worker.wait_ready(WORKER_WAIT_S)
+            except (TimeoutError, WorkerError):
+                pass  # the re-solve reports it (and keeps the running plan, or stops if unsafe)
         with self._lock:
             outcome = self._submit(data, arrived)
             self.outcomes.append(outcome)
@@ -202,11 +209,6 @@ class Replanner:
             return ReplanOutcome("refused", str(exc), bad_field=exc.field)
         self._event("update", update.describe())
         self.world, self.world_t = world, arrived  # the world changed, whatever becomes of the plan
-        if not self.worker.ready:  # (started with the motion: an early update waits for it, so that
-            try:                   # the splice knot is chosen knowing where the arms are then)
-                self.worker.wait_ready(WORKER_WAIT_S)
-            except (TimeoutError, WorkerError) as exc:
-                return ReplanOutcome("kept", f"the re-solve worker is not ready ({exc or 'timed out'}): world updated")
         deadline = time.monotonic() + START_WAIT_S  # an update racing the motion's start waits for it
         while not (progress := self.executor.progress())[0] and time.monotonic() < deadline:
             time.sleep(0.01)
