@@ -175,7 +175,6 @@ class Executor:
         self._cancel_reason = ""
         self._offer: PreparedSplice | None = None  # handed to the loop (one slot, latest wins)
         self._progress = (False, "", 0.0)  # (streaming, phase, plan time s), written by the loop
-        self._running: Plan | None = None
         self._streamed: tuple | None = None  # (plan, interpolator, table) streaming now, one tuple
         self._result: ExecutionResult | None = None  # of the execution streaming now
         self._hold_reason = ""  # non-empty: the plan clock is held at a standstill
@@ -202,7 +201,8 @@ class Executor:
     def progress(self) -> tuple[bool, str, float, Plan | None]:
         """(streaming, phase, plan time in s, the plan being streamed), from any thread."""
         streaming, phase, plan_time = self._progress
-        return streaming, phase, plan_time, self._running
+        streamed = self._streamed
+        return streaming, phase, plan_time, streamed[0] if streamed is not None else None
 
     def record_spliced_plan(self, plan: Plan) -> None:
         """A plan the loop has spliced in, to the observer (from the thread that offered it)."""
@@ -316,14 +316,13 @@ class Executor:
         gc.collect()
         gc.disable()
         self.link.loop_thread = threading.get_ident()
-        self._running, self._offer, self._result = plan, None, result
-        self._streamed = (plan, interp, table)
+        self._offer, self._result, self._streamed = None, result, (plan, interp, table)
         self._hold_reason = ""
         try:
             return self._loop(plan, interp, table, goal_q, result)
         finally:
             self._progress = (False, "", self._progress[2])
-            self._running, self._result, self._streamed = None, None, None
+            self._result, self._streamed = None, None
             offer, self._offer = self._offer, None
             if offer is not None:
                 offer.settle("the execution ended")
@@ -352,7 +351,6 @@ class Executor:
                        f"{offer.knot} needed it before {offer.swap_before_s:.3f} s")
         else:
             stream.table, stream.last = offer.table, len(offer.table) - 1
-            self._running = offer.plan
             self._streamed = (offer.plan, offer.interp, offer.table)
             result.splices += 1
             self._event(result, "splice", f"at knot {offer.knot} ({offer.knot * offer.plan.dt:.2f} s), plan "

@@ -264,13 +264,12 @@ class Replanner:
                                             f"the re-solve failed: {splice.tail.message}", solve_s, info)
             t_prep = time.perf_counter()
             try:
-                streamed = self.executor.streamed()
-                shared = streamed[1:] if streamed is not None and streamed[0] is running else None
+                streamed = self.executor.streamed()  # (prepare_splice checks it shares the knots)
                 prepared = prepare_splice(splice.plan, knot, self.limits, self.rate_hz,
                                           f"{what}: {splice.iterations} iterations, "
                                           f"{splice.solve_time_s * 1e3:.1f} ms ({splice.tail.route}"
                                           f"{f', tail x{stretch:g}' if stretch > 1 else ''})",
-                                          running=shared)
+                                          running=streamed[1:] if streamed is not None else None)
                 break
             except PlanRejected as exc:
                 rejected = exc
