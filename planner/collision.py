@@ -185,12 +185,8 @@ class CellCollision:
                    if obs.type in ("box", "cylinder")]
         # Moving spheres (a velocity): at centre + velocity t at the time t of each
         # configuration (``evaluate(..., times=)``; t = 0 when no times are given), last.
-        self.moving_spheres = [o for o in problem.obstacles if o.type == "sphere" and o.moves]
         others += [("moving", o) for o, obs in enumerate(problem.obstacles)
                    if obs.type == "sphere" and obs.moves]
-        self._mov_c0 = np.array([o.center for o in self.moving_spheres], float).reshape(-1, 3)
-        self._mov_v = np.array([o.velocity for o in self.moving_spheres], float).reshape(-1, 3)
-        self._mov_r = np.array([o.radius for o in self.moving_spheres], float)
         self.env_others = others
         self._coal_geoms = [_coal_shape(o) for o in self.coal_obstacles]
         self._coal_tfs = [coal.Transform3s(np.eye(3), o.center.astype(float))
@@ -209,10 +205,17 @@ class CellCollision:
         self._request.gjk_tolerance = 1e-9  # default 1e-6 leaves ~1e-3 relative gradient error
         self._result = coal.DistanceResult()
         self.arm_names = [a.name for a in problem.arms]
-        self.env_names = (["floor"] + self.static_names
-                          + [o.type for o in self.coal_obstacles]
-                          + [f"moving sphere {o.id}".rstrip() for o in self.moving_spheres])
+        self._fixed_env_names = ["floor"] + self.static_names + [o.type for o in self.coal_obstacles]
+        self._place_moving_spheres([o for o in problem.obstacles if o.type == "sphere" and o.moves])
         self._build_pair_table()
+
+    def _place_moving_spheres(self, spheres: list[Obstacle]) -> None:
+        """The moving spheres' arrays and names (the last ``env_others`` / ``env_names``)."""
+        self.moving_spheres = list(spheres)
+        self._mov_c0 = np.array([o.center for o in spheres], float).reshape(-1, 3)
+        self._mov_v = np.array([o.velocity for o in spheres], float).reshape(-1, 3)
+        self._mov_r = np.array([o.radius for o in spheres], float)
+        self.env_names = self._fixed_env_names + [f"moving sphere {o.id}".rstrip() for o in spheres]
 
     @cached_property
     def _capsule_shapes(self) -> list[list[coal.Capsule]]:
@@ -567,12 +570,7 @@ class CellCollision:
         if len(spheres) != len(self.moving_spheres) or not all(o.type == "sphere" and o.moves for o in spheres):
             raise ValueError(f"{len(self.moving_spheres)} moving spheres expected")
         new = copy.copy(self)
-        new.moving_spheres = list(spheres)
-        new._mov_c0 = np.array([o.center for o in spheres], float).reshape(-1, 3)
-        new._mov_v = np.array([o.velocity for o in spheres], float).reshape(-1, 3)
-        new._mov_r = np.array([o.radius for o in spheres], float)
-        kept = len(self.env_names) - len(spheres)
-        new.env_names = self.env_names[:kept] + [f"moving sphere {o.id}".rstrip() for o in spheres]
+        new._place_moving_spheres(spheres)
         return new
 
     def worst_arm(self, dist: CellDistances, knot: int) -> list[int]:
