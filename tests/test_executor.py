@@ -26,8 +26,6 @@ from ilqarm_exec.execution.commands import CommandFrames, CommandTable
 from ilqarm_exec.execution.executor import CellLink, Executor
 from ilqarm_exec.execution.interpolate import PlanInterpolator
 from planner.plan import Plan
-from planner.problem import load_problem
-from planner.solver import plan as run_planner
 from tests.support import end_process, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,14 +47,6 @@ def start_node(port: int, arms: str | None = None, listen: int | None = None) ->
 
 def stop_process(proc: subprocess.Popen) -> None:
     end_process(proc, resume=True)  # a fault test may have SIGSTOPped it
-
-
-@pytest.fixture(scope="module")
-def cross():
-    problem = load_problem(PROBLEM)
-    result = run_planner(problem)
-    assert result.success
-    return problem, result
 
 
 class Recorder:
@@ -84,8 +74,8 @@ def executor_session():
     session.close()
 
 
-def test_executes_plan_to_goal(cross, executor_session):
-    problem, result = cross
+def test_executes_plan_to_goal(cross_and_plan, executor_session):
+    problem, result = cross_and_plan
     port, session = executor_session
     node = start_node(port)
     try:
@@ -106,10 +96,10 @@ def test_executes_plan_to_goal(cross, executor_session):
         stop_process(node)
 
 
-def test_command_table_and_frames(cross, executor_session):
+def test_command_table_and_frames(cross_and_plan, executor_session):
     """The precomputed stream is the interpolation then the final approach, and the patched
     wire templates are byte for byte ``JointCommand.encode``."""
-    problem, result = cross
+    problem, result = cross_and_plan
     limits = problem.robot.limits
     interp = PlanInterpolator(result, limits, 500.0)
     table = CommandTable(interp, result.goal, limits, result.arm_names)
@@ -141,8 +131,8 @@ def test_command_table_and_frames(cross, executor_session):
     link.close()
 
 
-def test_sigkill_one_adapter_stops_the_other_within_50ms(cross, executor_session):
-    problem, result = cross
+def test_sigkill_one_adapter_stops_the_other_within_50ms(cross_and_plan, executor_session):
+    problem, result = cross_and_plan
     port, session = executor_session
     nodes = {"a0": start_node(port, "a0"), "a1": start_node(port, "a1")}
     try:
@@ -177,8 +167,8 @@ def test_sigkill_one_adapter_stops_the_other_within_50ms(cross, executor_session
             stop_process(n)
 
 
-def test_sigstop_executor_watchdogs_stop_arms_within_100ms(cross, tmp_path):
-    problem, result = cross
+def test_sigstop_executor_watchdogs_stop_arms_within_100ms(cross_and_plan, tmp_path):
+    problem, result = cross_and_plan
     plan_path = tmp_path / "plan.json"
     result.save(plan_path)
     port, observe_port = zs.free_port(), zs.free_port()
@@ -235,8 +225,8 @@ def _violating(plan: Plan, kind: str) -> Plan:
     return replace(plan, q=q, qd=qd, qdd=qdd)
 
 
-def test_bad_plans_rejected_before_any_motion(cross, executor_session):
-    problem, result = cross
+def test_bad_plans_rejected_before_any_motion(cross_and_plan, executor_session):
+    problem, result = cross_and_plan
     port, session = executor_session
     node = start_node(port)
     try:
@@ -260,8 +250,8 @@ def test_bad_plans_rejected_before_any_motion(cross, executor_session):
         stop_process(node)
 
 
-def test_malformed_messages_counted_and_ignored(cross, executor_session):
-    problem, result = cross
+def test_malformed_messages_counted_and_ignored(cross_and_plan, executor_session):
+    problem, result = cross_and_plan
     port, session = executor_session
     node = start_node(port)
     try:
