@@ -27,10 +27,9 @@ import time
 
 import numpy as np
 
-from .bench_scaling import Tap, default_problem_and_reverse, inter_arm_distances, parse_scenarios
-from .common import EXIT_OK, err, positive_int
-from .executing import add_executor_arguments, executor_config
-from .inputs import check_executor_config
+from .bench_scaling import Tap, bench_inputs, inter_arm_distances
+from .common import EXIT_BAD_INPUT, EXIT_OK, err, positive_int
+from .executing import add_executor_arguments
 
 SCENARIOS = ("goal", "crossing")
 EXIT_UNSOLVED = 3
@@ -112,13 +111,11 @@ def cmd_bench_replan(args) -> int:
     from ..execution.solve_worker import SolveWorker
     from ..remote.updates import UpdateEndpoint
 
-    scenarios = parse_scenarios(args.scenarios, SCENARIOS)
-    if scenarios is None:
-        return 2
-    check_executor_config(args)
-    problems = default_problem_and_reverse()
+    inputs = bench_inputs(args, SCENARIOS)
+    if inputs is None:
+        return EXIT_BAD_INPUT
+    scenarios, problems, config = inputs
     forward = problems[0]
-    config = executor_config(args)
     rng = np.random.default_rng([args.seed, 16])
     names = tuple(a.name for a in forward.arms)
     limits = forward.robot.limits

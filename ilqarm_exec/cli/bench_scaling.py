@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from .common import EXIT_OK, err, positive_int
+from .common import EXIT_BAD_INPUT, EXIT_OK, err, positive_int
 from .executing import EXIT_ABORTED, add_executor_arguments, executor_config
 from .inputs import check_executor_config, read_problem
 
@@ -175,6 +175,17 @@ def default_problem_and_reverse() -> list:
     return [forward, parse_problem(raw)]
 
 
+def bench_inputs(args, known: tuple[str, ...]):
+    """What a bench on the PyBullet cell starts from: (its ``--scenarios``, the default problem
+    and its reverse, the executor configuration); None, said on stderr, for a bad
+    ``--scenarios`` (a bad executor config raises like every command's)."""
+    scenarios = parse_scenarios(args.scenarios, known)
+    if scenarios is None:
+        return None
+    check_executor_config(args)
+    return scenarios, default_problem_and_reverse(), executor_config(args)
+
+
 def cmd_bench_scaling(args) -> int:
     from dataclasses import replace
 
@@ -186,17 +197,15 @@ def cmd_bench_scaling(args) -> int:
     from ..execution.cell import DEFAULT_PROBLEM, SIM_CELL_NAME, embedded_cell, executor_link
     from ..execution.executor import Executor
 
-    scenarios = parse_scenarios(args.scenarios, SCENARIOS)
-    if scenarios is None:
-        return 2
-    check_executor_config(args)
-    problems = default_problem_and_reverse()
+    inputs = bench_inputs(args, SCENARIOS)
+    if inputs is None:
+        return EXIT_BAD_INPUT
+    scenarios, problems, config = inputs
     forward = problems[0]
     plans = [run_planner(p) for p in problems]
     if not all(p.success for p in plans):
         err("the benchmark problem (or its reverse) is not solved")
         return EXIT_UNSOLVED
-    config = executor_config(args)
     planned_min = [planned_minimum(p, plan, config.rate_hz) for p, plan in zip(problems, plans)]
     names = plans[0].arm_names
     port = args.port or zenoh_session.free_port()
