@@ -32,26 +32,11 @@ from planner.baselines.report import plot_panels  # noqa: E402
 from planner.scenarios import generate_instance  # noqa: E402
 from planner.strategy import StrategyOptions  # noqa: E402
 from planner.strategy import plan as strategy_plan  # noqa: E402
+from tools.profile_planner import timed  # noqa: E402
 
 PARTS = ("LQ recursion", "cost", "rollouts", "validation")
 parts: collections.Counter = collections.Counter()
 GROUPED = {"on": True}  # False: every LQ game solved without its arm groups
-
-
-def timed(owner, name: str, label: str, wrap=None) -> None:
-    """Replace owner.name by a wrapper that adds its wall time to parts[label]."""
-    original = getattr(owner, name)
-
-    def wrapper(*args, **kwargs):
-        if wrap is not None:
-            args = wrap(*args)
-        start = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            parts[label] += time.perf_counter() - start
-
-    setattr(owner, name, wrapper)
 
 
 def _ungrouped(game):
@@ -99,10 +84,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("bench-out/arms"))
     args = ap.parse_args(argv)
     sizes = [int(a) for a in args.arms.split(",")]
-    timed(S, "solve_lq_game", "LQ recursion", wrap=_ungrouped)
-    timed(S.GameCost, "evaluate", "cost")
-    timed(S, "_rollout", "rollouts")
-    timed(S.ILQGameSolver, "_validate", "validation")
+    calls: collections.Counter = collections.Counter()
+    timed(S, "solve_lq_game", "LQ recursion", parts, calls, before=_ungrouped)
+    timed(S.GameCost, "evaluate", "cost", parts, calls)
+    timed(S, "_rollout", "rollouts", parts, calls)
+    timed(S.ILQGameSolver, "_validate", "validation", parts, calls)
     modes = (True, False) if args.compare else (True,)
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[tuple[int, bool], list[dict]] = {(n, g): [] for n in sizes for g in modes}

@@ -21,17 +21,21 @@ totals: collections.Counter = collections.Counter()
 calls: collections.Counter = collections.Counter()
 
 
-def timed(owner, name: str, label: str) -> None:
-    """Replace owner.name by a wrapper that adds its wall time to totals[label]."""
+def timed(owner, name: str, label: str, into: collections.Counter = totals,
+          counts: collections.Counter = calls, before=None) -> None:
+    """Replace owner.name by a wrapper that adds its wall time to into[label] and its calls to
+    counts[label]; ``before``, when given, maps the call's positional arguments first."""
     original = getattr(owner, name)
 
     def wrapper(*args, **kwargs):
+        if before is not None:
+            args = before(*args)
         start = time.perf_counter()
         try:
             return original(*args, **kwargs)
         finally:
-            totals[label] += time.perf_counter() - start
-            calls[label] += 1
+            into[label] += time.perf_counter() - start
+            counts[label] += 1
 
     setattr(owner, name, wrapper)
 
