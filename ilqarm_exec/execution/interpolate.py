@@ -115,8 +115,8 @@ class PlanInterpolator:
         """``reuse``, ``reuse_segments``: an interpolator of a plan whose first
         ``reuse_segments`` + 1 knots (positions, velocities, knot accelerations) are this
         plan's (a splice: the running plan's), at the same limits and smoothing: those
-        segments are taken from it instead of being solved again (ValueError if the knots
-        differ)."""
+        segments are taken from it instead of being solved again (none are when they differ:
+        ``reused_segments`` says how many were)."""
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"control rate must be a positive number of Hz, got {rate_hz}")
         start = time.perf_counter()
@@ -184,7 +184,8 @@ class PlanInterpolator:
         self.build_time_s = time.perf_counter() - start
 
     def _reusable(self, reuse: PlanInterpolator | None, segments: int, smooth: bool) -> int:
-        """How many leading segments ``reuse`` shares with this plan (``__init__``)."""
+        """How many leading segments ``reuse`` shares with this plan (``__init__``): all
+        ``segments`` or, when its knots or settings differ, none."""
         if reuse is None or segments <= 0:
             return 0
         segments = min(segments, self.steps, reuse.steps)
@@ -195,9 +196,7 @@ class PlanInterpolator:
                         for f in ("position_lower", "position_upper", "velocity", "acceleration", "jerk"))
                 and np.array_equal(reuse.q[:k], self.q[:k]) and np.array_equal(reuse.qd[:k], self.qd[:k])
                 and np.array_equal(reuse.knot_acc[:k], self.knot_acc[:k]))
-        if not same:
-            raise ValueError(f"the interpolator to reuse does not share this plan's first {segments} segments")
-        return segments
+        return segments if same else 0
 
     # --- sampling ---------------------------------------------------------------------------
     @property

@@ -49,10 +49,8 @@ def prepare_splice(plan: Plan, knot: int, limits, rate_hz: float, detail: str = 
         raise ValueError(f"splice knot {knot} outside 2..{plan.steps}")
     old_interp, old_table = running if running is not None else (None, None)
     shared = knot - 1  # segments 0 .. knot - 2 end at or before knot - 1: the running plan's
-    try:
-        interp = PlanInterpolator(plan, limits, rate_hz, reuse=old_interp, reuse_segments=shared)
-    except ValueError:  # not the plan it was spliced from (the executor swapped meanwhile)
-        interp, old_table = PlanInterpolator(plan, limits, rate_hz), None
+    # (none are taken when ``running`` is another plan's: the executor swapped meanwhile)
+    interp = PlanInterpolator(plan, limits, rate_hz, reuse=old_interp, reuse_segments=shared)
     goal = plan.goal if plan.goal is not None else plan.q[-1]
     table = CommandTable(interp, np.asarray(goal, float), limits, plan.arm_names,
                          reuse=old_table if interp.reused_segments else None, reuse_until_s=shared * plan.dt)
