@@ -267,11 +267,11 @@ def log_run(rec, data: RunData) -> dict[str, Any]:
     # re-solved plan's flange paths (lighter) beside the plan the execution started with
     spliced = data.get(M.TOPIC_SPLICED)
     if frames is not None and plan is not None and spliced:
-        for _, p in [(0, plan)] + list(spliced):
+        for t, p in [(0.0, plan)] + [(M.stamp_to_s(m.header.stamp), m) for _, m in spliced]:
             if tuple(p.arm_names) != tuple(arm_names):
                 continue
             pts = frames.poses(np.array(p.q, float).reshape(p.knots, p.arms, p.dof))[..., :3, 3]
-            rec.set_time("exec_time", duration=M.stamp_to_s(p.header.stamp) if p is not plan else 0.0)
+            rec.set_time("exec_time", duration=t)
             for a, arm in enumerate(arm_names):
                 light = tuple(min(255, c + 100) for c in colors[arm])
                 rec.log(f"plan/in_force/{arm}/flange_path", rr.LineStrips3D([pts[:, a, -1]], radii=0.004,

@@ -159,6 +159,7 @@ class WriterCore:
         return mono_ns - origin
 
     def _exec_t(self, mono_ns: int) -> float:
+        """Seconds since the execution began (0 before any did)."""
         return self._exec_ns(mono_ns) * 1e-9
 
     # ---- items
@@ -192,17 +193,17 @@ class WriterCore:
             self._handle_plan(*item[1:])
         elif kind == "spliced":
             _, t, plan = item
-            at = self._exec_t(t) if self._exec_origin_ns is not None else 0.0
-            self._write(M.TOPIC_SPLICED, "ilqarm_msgs/msg/Plan", dict(plan_message(plan), header=M.header(at)), t)
+            msg = dict(plan_message(plan), header=M.header(self._exec_t(t)))
+            self._write(M.TOPIC_SPLICED, "ilqarm_msgs/msg/Plan", msg, t)
         elif kind == "check":
             _, t, msg = item
-            msg = dict(msg, header=M.header(self._exec_t(t) if self._exec_origin_ns is not None else 0.0))
+            msg = dict(msg, header=M.header(self._exec_t(t)))
             self._write(M.TOPIC_CHECK, "ilqarm_msgs/msg/CheckReport", msg, t)
             self.checks.append({"kind": msg["kind"], "ok": bool(msg["ok"]),
                                 "violations": len(msg["violations"]), "summary": msg["summary"]})
         elif kind in ("srv_request", "srv_reply"):
             _, t, msg = item
-            msg = dict(msg, header=M.header(self._exec_t(t) if self._exec_origin_ns is not None else 0.0))
+            msg = dict(msg, header=M.header(self._exec_t(t)))
             if kind == "srv_request":
                 self._write(M.TOPIC_SERVICE_REQUEST, "ilqarm_msgs/msg/ServiceRequest", msg, t)
                 counts = self.service["requests"]
