@@ -81,8 +81,8 @@ def _at(M: np.ndarray, t: int, ndim: int) -> np.ndarray:
 # more, the dense products' BLAS calls win (measured 2026-12-13 on games taken from ring2/3/4
 # plans: 0.77 vs 2.33 ms, 2.85 vs 3.57 ms, 9.8 vs 6.1 ms per solve). With the couplings known
 # (``LQGame.coupled``, as the planner's games have them) the compiled recursion by groups wins
-# for any number (2026-12-24, games from ring2/3/4 plans: 0.27 vs 1.60, 0.57 vs 2.73, 0.89 vs
-# 4.83 ms per solve; BENCHMARKS.md).
+# for any number (2026-12-24, `python tools/bench_arms.py --compare`: 0.30 vs 0.62, 0.56 vs
+# 2.12, 1.11 vs 4.94 ms per solve for 2 / 3 / 4 arms; BENCHMARKS.md).
 STRUCTURED_MAX_PLAYERS = 3
 
 
