@@ -83,9 +83,14 @@ def _closest_batch(p1, q1, p2, q2, c1, c2) -> None:
         segment_closest(p1[k], q1[k], p2[k], q2[k], c1[k], c2[k])
 
 
+def _kernel_input(a, shape: tuple) -> np.ndarray:
+    """``a`` broadcast to ``shape`` as the kernels' signatures have it: C order, float64 and
+    writable (``broadcast_to`` gives a read-only view, which numba would compile again for)."""
+    return np.require(np.broadcast_to(a, shape), dtype=float, requirements=("C", "W"))
+
+
 def _flat_points(shape: tuple, *arrays: np.ndarray) -> list[np.ndarray]:
-    return [np.ascontiguousarray(np.broadcast_to(a, shape + (3,)), dtype=float).reshape(-1, 3)
-            for a in arrays]
+    return [_kernel_input(a, shape + (3,)).reshape(-1, 3) for a in arrays]
 
 
 def closest_points_segments(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray
@@ -114,8 +119,7 @@ def capsule_capsule(p1: np.ndarray, q1: np.ndarray, r1: np.ndarray, p2: np.ndarr
     shape = np.broadcast_shapes(p1.shape[:-1], q1.shape[:-1], p2.shape[:-1], q2.shape[:-1],
                                 np.shape(r1), np.shape(r2))
     a0, a1, b0, b1 = _flat_points(shape, p1, q1, p2, q2)
-    ra = np.ascontiguousarray(np.broadcast_to(r1, shape), dtype=float).ravel()
-    rb = np.ascontiguousarray(np.broadcast_to(r2, shape), dtype=float).ravel()
+    ra, rb = _kernel_input(r1, shape).ravel(), _kernel_input(r2, shape).ravel()
     d = np.empty(len(ra))
     c1, c2, normal = np.empty_like(a0), np.empty_like(a0), np.empty_like(a0)
     _capsule_capsule_batch(a0, a1, ra, b0, b1, rb, d, c1, c2, normal)

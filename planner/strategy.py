@@ -21,6 +21,13 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
    motion validates, else rest-to-rest along every segment (``rrt-polyline``, exactly the
    polyline the edge checks proved clear).
 
+Shortening (``StrategyOptions.shorten``, on by default): a valid plan that starts at rest is
+then shrunk toward every arm's straight line as far as the validator allows
+(``planner.shorten``: one constant affine map per arm, so the motion stays one double-integrator
+motion with the same start and goal; ``validation['shortened']`` says by how much). The game's
+detours are wider than they need to be (its control cost hardly sees a broad one); a re-solve
+from a moving start is not shortened (the map would change the start velocity).
+
 Horizon: a sampling path that does not fit in the problem's horizon within the velocity and
 acceleration limits is timed at its own, longer duration (whole steps of the problem's dt) and
 refined by a game over that longer horizon. Plans of any length at the problem's dt are accepted
@@ -52,11 +59,14 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from .dynamics import join_state
 from .motion.checker import MotionChecker, Outcome, finish_plan
 from .motion.sampling import SampledPath, SamplingSettings, sample_path
 from .motion.timing import TimedPath, retime_smooth, retime_stop
 from .plan import Plan
 from .problem import Problem
+from .robot import DOF
+from .shorten import shorten
 from .solver import ILQGameSolver, IterationRecord, PlannerOptions, drift_correction
 
 ROUTES = ("ilq:straight", "ilq:retract", "ilq:rrt-warm", "rrt-smoothed", "rrt-polyline")
@@ -74,6 +84,7 @@ class StrategyOptions:
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
     time_limit: float = 120.0  # s, all stages together (set-up included)
     guide: bool = True  # grow the sampling trees along the game's failed trajectories first
+    shorten: bool = True  # shrink a valid plan's detours toward the straight line (planner.shorten)
 
 
 @dataclass
@@ -233,7 +244,25 @@ class StrategyPlanner:
                 fallback = self._sampled_plan(path)
         if not result.success and fallback is not None and fallback.success:
             result = fallback
+        if result.success and o.shorten and not moving:
+            self._shorten(result)
         return self._finish(result)
+
+    def _shorten(self, result: Plan) -> None:
+        """Shrink the plan's detours toward the straight line (``planner.shorten``), in place,
+        when a shorter version validates; its costs are then the shortened motion's."""
+        solver = self._solver(result.steps)
+        goal = np.array([a.goal for a in self.problem.arms])
+        done = shorten(result, goal, solver.validator)
+        if done is None:
+            return
+        (q, qd, qdd), report, record = done
+        result.q, result.qd, result.qdd = q, qd, qdd
+        T, N = qdd.shape[0], qdd.shape[1]
+        result.costs = solver.cost.evaluate(join_state(q, qd), qdd.reshape(T, N * DOF),
+                                            derivatives=False).costs.tolist()
+        result.validation = {**(result.validation or {}), **report.to_dict(),
+                             "shortened": record.to_dict()}
 
     def _finish(self, result: Plan) -> Plan:
         result.planning_time_s = time.perf_counter() - self.started

@@ -64,11 +64,16 @@ def test_refined_plan_is_shorter_than_the_sampling_path(stuck, stuck_plan):
 
 def test_easy_instance_ends_in_the_first_stage_like_the_pure_game():
     problem = load_problem(Path(__file__).resolve().parents[1] / "configs/problems/dual_ur5e_cross.toml")
-    result = plan(problem)
+    result = plan(problem, StrategyOptions(shorten=False))
     pure = game_plan(problem)
     assert result.success and result.route == pure.route == "ilq:straight"
     np.testing.assert_array_equal(result.q, pure.q)  # the same iterates, the same plan
     assert [s["route"] for s in result.validation["strategy"]["stages"]] == ["ilq:straight"]
+    # by default that plan is then shortened (planner.shorten): the same start, a shorter path
+    short = plan(problem)
+    assert short.success and short.validation["shortened"]["beta"] < 1.0
+    np.testing.assert_array_equal(short.q[0], pure.q[0])
+    assert short.path_length() < pure.path_length()
 
 
 def test_sampling_fallback_is_a_valid_plan(stuck):

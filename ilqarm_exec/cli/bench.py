@@ -27,6 +27,7 @@ from .planning import (
     VARIANT_NAMES,
     add_clearance_argument,
     add_planner_arguments,
+    add_shorten_argument,
     planner_options,
 )
 
@@ -166,6 +167,7 @@ def add_bench(subparsers) -> None:
     p.add_argument("--save-plans", action="store_true",
                    help="also write every plan to <out>/plans/<scenario>/<planner or variant>/<name>.json")
     add_planner_arguments(p, variant=False)
+    add_shorten_argument(p)
     _add_generator_arguments(p)
     p.set_defaults(func=cmd_bench)
 
@@ -222,6 +224,8 @@ def cmd_bench(args) -> int:
                                 "rrtstar_time": args.rrtstar_time}
             if args.max_iterations is not None:
                 planner_settings["max_iterations"] = args.max_iterations
+            if args.no_shorten:
+                planner_settings["shorten"] = False
             results = bench.run_planners(instances, planners, planner_settings,
                                          on_result=on_result,
                                          on_record=lambda r: bench.append_jsonl(r, jsonl))
@@ -240,7 +244,7 @@ def cmd_bench(args) -> int:
                 "seed": args.seed, "line_collision": args.line_collision, **overrides}
     if planners:
         settings.update(planners=planners, variants=None, rrtstar_time=args.rrtstar_time,
-                        time_limit=args.time_limit or 120.0)
+                        time_limit=args.time_limit or 120.0, shorten=not args.no_shorten)
     header = (f"ilqarm bench: {args.count} instance(s) per scenario, seed {args.seed}, "
               f"{info['date']}, {info['cpu']} ({info['cpu_count']} CPUs), "
               f"commit {info.get('commit', '?')}{' (dirty)' if info.get('dirty') else ''}\n\n")

@@ -32,7 +32,7 @@ from .inputs import (
     read_setup,
     run_folder,
 )
-from .planning import planner_for
+from .planning import add_shorten_argument, planner_for
 
 EXIT_UNSOLVED = 3
 
@@ -121,6 +121,7 @@ def add_run(subparsers) -> None:
     p.add_argument("--planner", choices=("strategy", "ilq"), default="strategy",
                    help="strategy (default): the ILQ game, then a game warm-started from an "
                         "RRT-Connect path, then that path; ilq: the ILQ game alone")
+    add_shorten_argument(p)
     p.add_argument("--clearance", type=non_negative_float, default=None, metavar="M",
                    help="how close (m) capsules may come: the cost, the validator and the "
                         "start/goal check (default: the problem file's, else 0.01)")
@@ -170,7 +171,8 @@ def _plan_and_execute(args, problem, problem_path, cell_path, cell_name, out_dir
     from ..execution.cell import embedded_cell
     from ..execution.on_cell import forwarder_priority
 
-    run_planner, options = planner_for(argparse.Namespace(variant="full", planner=args.planner))
+    run_planner, options = planner_for(argparse.Namespace(variant="full", planner=args.planner,
+                                                        no_shorten=args.no_shorten))
     with recording(None if args.no_record else out_dir, problem.name, "run",
                    rt_priority=forwarder_priority(executor_config(args))) as recorder:
         print(f"planning {problem.name!r}: {problem.n_arms} arms, {problem.horizon:g} s ...", flush=True)

@@ -52,7 +52,15 @@ def planner_for(args):
         options = replace(options, game_iterations=overrides["max_iterations"])
     if "time_limit" in overrides:
         options = replace(options, time_limit=overrides["time_limit"])
+    if getattr(args, "no_shorten", False):
+        options = replace(options, shorten=False)
     return plan, options
+
+
+def add_shorten_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-shorten", action="store_true",
+                   help="keep the game's plan as it converged (default: the strategy shrinks its "
+                        "detours toward the straight line as far as the validator allows)")
 
 
 def add_clearance_argument(p: argparse.ArgumentParser) -> None:
@@ -73,6 +81,7 @@ def add_planner_arguments(p: argparse.ArgumentParser, variant: bool) -> None:
         p.add_argument("--planner", choices=PLAN_ROUTES, default="strategy",
                        help="strategy (default): the ILQ game, then a game warm-started from an "
                             "RRT-Connect path, then that path; ilq: the ILQ game alone")
+        add_shorten_argument(p)
 
 
 def load_problem_for_cli(path: Path, clearance: float | None):

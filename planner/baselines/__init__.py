@@ -42,10 +42,10 @@ def _ilq(problem: Problem, time_limit: float = 120.0, max_iterations: int | None
 
 
 def _strategy(problem: Problem, time_limit: float = 120.0, max_iterations: int | None = None,
-              **_ignored) -> Plan:
+              shorten: bool = True, **_ignored) -> Plan:
     from ..strategy import StrategyOptions, plan
 
-    options = StrategyOptions(time_limit=time_limit)
+    options = StrategyOptions(time_limit=time_limit, shorten=shorten)
     if max_iterations is not None:
         options = replace(options, game_iterations=max_iterations)
     return plan(problem, options)
@@ -54,8 +54,8 @@ def _strategy(problem: Problem, time_limit: float = 120.0, max_iterations: int |
 def _rrtconnect(problem: Problem, time_limit: float = 120.0, **settings) -> Plan:
     from .ompl_rrt import rrt_connect
 
-    settings.pop("rrtstar_time", None)
-    settings.pop("max_iterations", None)
+    for strategy_only in ("rrtstar_time", "max_iterations", "shorten"):
+        settings.pop(strategy_only, None)
     return rrt_connect(problem, time_limit=time_limit, **settings)
 
 
@@ -64,6 +64,7 @@ def _rrtstar(problem: Problem, time_limit: float = 120.0, rrtstar_time: float = 
     from .ompl_rrt import rrt_star
 
     settings.pop("max_iterations", None)
+    settings.pop("shorten", None)
     return rrt_star(problem, time_limit=time_limit, rrtstar_time=rrtstar_time, **settings)
 
 
