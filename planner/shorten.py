@@ -15,11 +15,11 @@ Being linear and constant in time it maps the plan's double-integrator motion on
 qdd map by M_i too, so the knots stay consistent, the start state is kept (the start is at
 rest) and the goal error can only shrink (M_i maps goal - start onto itself). The map from the
 plan shrunk by beta to the one shrunk by beta' < beta is M_i(beta' / beta), a contraction, so
-the path length can only fall as beta does. The smallest beta whose knots keep the clearance
-is found by bisection on the
-knot distances (cheap: one distance pass per trial), then the whole motion is validated as
-every plan is (limits, continuous collisions); if that fails, beta halfway back to 1 is tried,
-and if that fails too the plan is kept as it was.
+the path length can only fall as beta does. One beta for every arm is bisected on the knot
+distances first (cheap: one distance pass per trial), then each arm's below that (one arm may
+need its detour where another does not); then the whole motion is validated as every plan is
+(limits, continuous collisions). If that fails, the common beta alone, then halfway back to
+1, are tried; if they fail too the plan is kept as it was.
 """
 
 from __future__ import annotations
@@ -29,93 +29,125 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .plan import Plan
 from .validate import CellValidator, ValidationReport
 
 KNOT_MARGIN = 0.004  # m beyond the clearance the bisection asks of the knots: the motion
 # between knots dips a few mm below them, which the final validation would otherwise reject
 MIN_GAIN = 0.01  # plans within this share of their straight line are left alone (little to gain)
-BISECTIONS = 4  # beta to 1/16
+BISECTIONS = 4  # one beta for every arm, to 1/16
+ARM_BISECTIONS = 2  # then each arm's below that, to a quarter of it,
+ARM_PASS_ABOVE = 0.02  # when the common factor leaves the path longer than this share of the line
 
 
 @dataclass(frozen=True)
 class Shortening:
-    """What ``shorten`` did: the factor kept and the path lengths (rad) before and after."""
+    """What ``shorten`` did: each arm's factor and the path lengths (rad) before and after."""
 
-    beta: float
+    beta: tuple[float, ...]
     path_length_before: float
     path_length_after: float
     trials: int  # knot checks and validations run
     seconds: float = 0.0
 
     def to_dict(self) -> dict:
-        return {"beta": round(self.beta, 4), "path_length_before": round(self.path_length_before, 4),
+        return {"beta": [round(b, 4) for b in self.beta],
+                "path_length_before": round(self.path_length_before, 4),
                 "path_length_after": round(self.path_length_after, 4), "trials": self.trials,
                 "seconds": round(self.seconds, 4)}
 
 
-def shrink_maps(start: np.ndarray, goal: np.ndarray, beta: float) -> np.ndarray:
-    """M_i(beta) (N, 6, 6) for starts and goals (N, 6)."""
+def shrink_maps(start: np.ndarray, goal: np.ndarray, beta: float | np.ndarray) -> np.ndarray:
+    """M_i(beta) (N, 6, 6) for starts and goals (N, 6); beta: one for all arms or (N,)."""
     chord = goal - start
     length = np.linalg.norm(chord, axis=-1, keepdims=True)
     u = np.where(length > 1e-9, chord / np.maximum(length, 1e-12), 0.0)
     proj = np.einsum("ni,nj->nij", u, u)
-    return proj + beta * (np.eye(start.shape[-1]) - proj)
+    return proj + np.asarray(beta, float)[..., None, None] * (np.eye(start.shape[-1]) - proj)
 
 
-def shrunk(plan: Plan, start: np.ndarray, goal: np.ndarray, beta: float
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The plan's q, qd, qdd under the shortening map with factor ``beta``."""
+Motion = tuple[np.ndarray, np.ndarray, np.ndarray]  # q, qd (T+1, N, 6) and qdd (T, N, 6)
+
+
+def shrunk(motion: Motion, goal: np.ndarray, beta: float | np.ndarray) -> Motion:
+    """A motion (starting at ``motion[0][0]``) under the shortening map with factor ``beta``."""
+    q, qd, qdd = motion
+    start = q[0]
     M = shrink_maps(start, goal, beta)
 
     def mapped(x: np.ndarray) -> np.ndarray:  # C order: what the compiled kernels are built for
         return np.ascontiguousarray(np.einsum("nij,tnj->tni", M, x))
 
-    return start + mapped(plan.q - start), mapped(plan.qd), mapped(plan.qdd)
+    return start + mapped(q - start), mapped(qd), mapped(qdd)
 
 
-def shorten(plan: Plan, goal: np.ndarray, validator: CellValidator
-            ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ValidationReport, Shortening] | None:
-    """The shortest valid shrink of a valid plan that starts at rest: its (q, qd, qdd), its
-    validation and what was done; None when the plan is left as it is (nothing to gain, or no
-    shrink validates)."""
+def path_length(q: np.ndarray) -> float:
+    """Joint-space path length over all arms (rad), as ``Plan.path_length``."""
+    return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=-1)))
+
+
+def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
+            ) -> tuple[Motion, ValidationReport, Shortening] | None:
+    """The shortest valid shrink of a motion that starts at rest (``validator``'s problem, at
+    its dt): the shrunk motion, its validation and what was done; None when the motion is left
+    as it is (nothing to gain, or no shrink validates)."""
     started = time.perf_counter()
-    if np.any(plan.qd[0]):
-        raise ValueError("shorten: the plan must start at rest (a moving start's velocity "
+    if np.any(motion[1][0]):
+        raise ValueError("shorten: the motion must start at rest (a moving start's velocity "
                          "would change under the map)")
-    start = plan.q[0]
+    start = motion[0][0]
     straight = float(np.sum(np.linalg.norm(goal - start, axis=-1)))
-    before = plan.path_length()
+    before = path_length(motion[0])
     if before <= straight * (1.0 + MIN_GAIN):
         return None
-    cell, dt = validator.cell, plan.dt
-    times = np.arange(plan.q.shape[0]) * dt
+    cell = validator.cell
+    times = np.arange(motion[0].shape[0]) * validator.problem.dt
     clear_to = validator.clearance + KNOT_MARGIN
     trials = 0
 
-    def knots_keep(beta: float) -> bool:
-        q = shrunk(plan, start, goal, beta)[0]
+    def knots_keep(beta: np.ndarray) -> bool:
+        q = shrunk(motion, goal, beta)[0]
         dist = cell.evaluate(q, gradients=False, exact_below=clear_to, times=times)
         # the validator's knot rule (a start or goal inside the clearance may stay so near it),
         # with the margin on top
         return validator.knots_clear(dist, q, margin=KNOT_MARGIN)
 
-    lo, hi = 0.0, 1.0  # hi: knots known to keep the clearance
-    for _ in range(BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        trials += 1
-        if knots_keep(mid):
-            hi = mid
-        else:
-            lo = mid
-    for beta in (hi, 0.5 * (hi + 1.0)):
-        if beta >= 1.0:
+    def bisect(beta: np.ndarray, arms: slice | int, steps: int) -> np.ndarray:
+        """beta with ``arms``' factor bisected ``steps`` times below its value (kept)."""
+        nonlocal trials
+        lo, hi = 0.0, float(np.max(beta[arms]))
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            trial = beta.copy()
+            trial[arms] = mid
+            trials += 1
+            if knots_keep(trial):
+                hi = mid
+            else:
+                lo = mid
+        out = beta.copy()
+        out[arms] = hi
+        return out
+
+    def length(beta: np.ndarray) -> float:
+        return path_length(shrunk(motion, goal, beta)[0])
+
+    n = start.shape[0]
+    together = bisect(np.ones(n), slice(None), BISECTIONS)  # every arm by one factor first
+    each = together
+    if n > 1 and length(together) > straight * (1.0 + ARM_PASS_ABOVE):
+        for arm in range(n):  # then each arm on its own (one may need its detour, another not)
+            each = bisect(each, arm, ARM_BISECTIONS)
+    tried: list[np.ndarray] = []
+    for beta in (each, together, 0.5 * (together + 1.0)):
+        if np.all(beta >= 1.0):
             break
+        if any(np.array_equal(beta, t) for t in tried):
+            continue
+        tried.append(beta)
         trials += 1
-        arrays = shrunk(plan, start, goal, beta)
+        arrays = shrunk(motion, goal, beta)
         report = validator.validate(*arrays)
         if report.valid:
-            after = float(np.sum(np.linalg.norm(np.diff(arrays[0], axis=0), axis=-1)))
-            return arrays, report, Shortening(beta, before, after, trials,
-                                              time.perf_counter() - started)
+            return arrays, report, Shortening(tuple(float(b) for b in beta), before, length(beta),
+                                              trials, time.perf_counter() - started)
     return None

@@ -165,10 +165,16 @@ class _Attempt:
     converged: bool
     message: str
     init: str = ""
+    notes: dict = field(default_factory=dict)  # the refinement's, for the plan's validation
 
     def rank(self) -> tuple:
         r = self.report
         return (r.valid, r.collision_free, r.min_distance)
+
+
+# A converged trajectory's (q, qd, qdd) -> a valid refinement of it: ((q, qd, qdd), its
+# ValidationReport, notes for the plan's validation), or None to validate the trajectory itself.
+Refine = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple | None]
 
 
 class ILQGameSolver:
@@ -184,6 +190,10 @@ class ILQGameSolver:
         self.validator = CellValidator(  # at the problem's clearance
             problem, self.cell, min_substeps=self.options.validation_substeps,
             goal_tolerance=self.options.goal_tolerance, rest_tolerance=self.options.rest_tolerance)
+        # Tried on a converged, knot-feasible trajectory before it is validated: a valid
+        # refinement of it ends the solve in its place (the strategy's shortening; None: the
+        # paper's game, which validates the trajectory itself).
+        self.refine: Refine | None = None
 
     def _local_game(self, ev: CostEvaluation) -> LQGame:
         """The LQ game around an evaluated trajectory: its cost quadratization and the dynamics."""
@@ -232,7 +242,7 @@ class ILQGameSolver:
             iterations=budget.used, planning_time_s=elapsed, route=f"ilq:{best.init}",
             converged=best.converged,
             message=message if report.valid else f"{message}: {'; '.join(report.issues)}",
-            costs=ev.costs.tolist(), validation=report.to_dict(),
+            costs=ev.costs.tolist(), validation={**report.to_dict(), **best.notes},
             goal=np.array([a.goal for a in p.arms]))
 
     def _attempt(self, U: np.ndarray, budget: _Budget,
@@ -246,7 +256,8 @@ class ILQGameSolver:
         X = rollout_open_loop(x0, U, p.dt, N)
         ev = self.cost.evaluate(X, U)
         merit = float(ev.costs.sum())
-        escalations, converged, report = 0, False, None
+        escalations, converged, report, notes = 0, False, None, {}
+        refine_first = self.refine is not None
         message = "iteration limit reached"
         while not budget.exhausted():
             budget.used += 1
@@ -281,7 +292,18 @@ class ILQGameSolver:
                                              self.cost.collision_scale))
             stationary = change < o.convergence_threshold or accepted is None
             if (stationary or step < o.convergence_threshold) and self._knot_feasible(X, ev):
-                report = self._validate(X, U)
+                # The refinement first (its validation stands for the trajectory's) until it
+                # fails once; then only on trajectories that validated themselves (a solve that
+                # keeps converging into contact between knots would pay for it every time).
+                refined = self._refined(X, U) if refine_first else None
+                refine_first = refine_first and refined is not None
+                if refined is None:
+                    report = self._validate(X, U)
+                    if report.valid and self.refine is not None and not refine_first:
+                        refined = self._refined(X, U)
+                if refined is not None:
+                    X, U, report, notes = refined
+                    ev = self.cost.evaluate(X, U, derivatives=False)  # the costs of the plan
                 if report.valid:
                     converged, message = True, "converged"
                     break
@@ -311,7 +333,16 @@ class ILQGameSolver:
                 message = "time limit reached"
         if report is None or not converged:
             report = self._validate(X, U)
-        return _Attempt(X, U, ev, report, converged, message)
+        return _Attempt(X, U, ev, report, converged, message, notes=notes if converged else {})
+
+    def _refined(self, X: np.ndarray, U: np.ndarray) -> tuple | None:
+        """``refine`` of a trajectory as (X, U, report, notes), or None."""
+        N = self.problem.n_arms
+        out = self.refine(*split_state(X, N), U.reshape(-1, N, DOF))
+        if out is None:
+            return None
+        (q, qd, qdd), report, notes = out
+        return join_state(q, qd), qdd.reshape(qdd.shape[0], -1), report, notes
 
     def _validate(self, X: np.ndarray, U: np.ndarray):
         q, qd = split_state(X, self.problem.n_arms)

@@ -59,13 +59,11 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from .dynamics import join_state
 from .motion.checker import MotionChecker, Outcome, finish_plan
 from .motion.sampling import SampledPath, SamplingSettings, sample_path
 from .motion.timing import TimedPath, retime_smooth, retime_stop
 from .plan import Plan
 from .problem import Problem
-from .robot import DOF
 from .shorten import shorten
 from .solver import ILQGameSolver, IterationRecord, PlannerOptions, drift_correction
 
@@ -143,8 +141,25 @@ class StrategyPlanner:
         if steps not in self._solvers:
             p = self.problem
             problem = p if steps == p.steps else replace(p, horizon=steps * p.dt)
-            self._solvers[steps] = ILQGameSolver(problem, self.options.game)
+            solver = ILQGameSolver(problem, self.options.game)
+            at_rest = not any(np.any(a.start_qd) for a in p.arms)
+            if self.options.shorten and at_rest:
+                solver.refine = self._shortener(solver)
+            self._solvers[steps] = solver
         return self._solvers[steps]
+
+    def _shortener(self, solver: ILQGameSolver):
+        """The solver's refinement: a converged trajectory shrunk toward the straight lines
+        (``planner.shorten``), validated in its place."""
+        goal = np.array([a.goal for a in self.problem.arms])
+
+        def refine(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):
+            done = shorten((q, qd, qdd), goal, solver.validator)
+            if done is None:
+                return None
+            motion, report, record = done
+            return motion, report, {"shortened": record.to_dict()}
+        return refine
 
     def _game(self, steps: int, iterations: int, initial: np.ndarray | str, route: str | None,
               path: SampledPath | None = None, seconds: float | None = None) -> Plan:
@@ -244,25 +259,7 @@ class StrategyPlanner:
                 fallback = self._sampled_plan(path)
         if not result.success and fallback is not None and fallback.success:
             result = fallback
-        if result.success and o.shorten and not moving:
-            self._shorten(result)
         return self._finish(result)
-
-    def _shorten(self, result: Plan) -> None:
-        """Shrink the plan's detours toward the straight line (``planner.shorten``), in place,
-        when a shorter version validates; its costs are then the shortened motion's."""
-        solver = self._solver(result.steps)
-        goal = np.array([a.goal for a in self.problem.arms])
-        done = shorten(result, goal, solver.validator)
-        if done is None:
-            return
-        (q, qd, qdd), report, record = done
-        result.q, result.qd, result.qdd = q, qd, qdd
-        T, N = qdd.shape[0], qdd.shape[1]
-        result.costs = solver.cost.evaluate(join_state(q, qd), qdd.reshape(T, N * DOF),
-                                            derivatives=False).costs.tolist()
-        result.validation = {**(result.validation or {}), **report.to_dict(),
-                             "shortened": record.to_dict()}
 
     def _finish(self, result: Plan) -> Plan:
         result.planning_time_s = time.perf_counter() - self.started

@@ -61,6 +61,22 @@ def test_plan_solves_the_default_problem(tmp_path):
     assert np.allclose(q[:, 0], toml_start)
 
 
+def test_plan_shortens_unless_told_not_to(tmp_path):
+    """The strategy's plan says how it was shortened; --no-shorten keeps the game's own plan
+    (longer, the same start and goal)."""
+    short, wide = tmp_path / "short.json", tmp_path / "wide.json"
+    for out, extra in ((short, ()), (wide, ("--no-shorten",))):
+        r = ilqarm("plan", CROSS, "--out", out, "--no-record", *extra, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    a, b = check_plan_file(short), check_plan_file(wide)
+    assert min(a["validation"]["shortened"]["beta"]) < 1.0 and "shortened" not in b["validation"]
+    qa, qb = (np.array([arm["q"] for arm in d["arms"]]) for d in (a, b))
+    np.testing.assert_array_equal(qa[:, 0], qb[:, 0])
+    length = lambda q: float(np.sum(np.linalg.norm(np.diff(q, axis=1), axis=-1)))  # noqa: E731
+    assert length(qa) < length(qb)
+    assert a["validation"]["shortened"]["path_length_before"] == pytest.approx(length(qb), abs=1e-3)
+
+
 @pytest.mark.parametrize("old,new,field", [
     (*BAD_START, "arms[0].start"),
     ("dt = 0.1", "dt = nan", "dt"),

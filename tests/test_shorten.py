@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -33,10 +31,10 @@ def detour():
 def test_the_map_keeps_the_chord_and_scales_the_rest(detour):
     problem, wide, _ = detour
     start, goal = wide.q[0], _goal(problem)
-    same = shrunk(wide, start, goal, 1.0)
+    same = shrunk((wide.q, wide.qd, wide.qdd), goal, 1.0)
     for a, b in zip(same, (wide.q, wide.qd, wide.qdd)):
         np.testing.assert_allclose(a, b, atol=1e-12)
-    q0, qd0, qdd0 = shrunk(wide, start, goal, 0.0)
+    q0, qd0, qdd0 = shrunk((wide.q, wide.qd, wide.qdd), goal, 0.0)
     chord = goal - start
     u = chord / np.linalg.norm(chord, axis=-1, keepdims=True)
     # beta = 0: every knot on its arm's chord, at the plan's own progress along it
@@ -48,7 +46,8 @@ def test_the_map_keeps_the_chord_and_scales_the_rest(detour):
 def test_shortened_plan_is_valid_shorter_and_one_motion(detour):
     problem, wide, short = detour
     record = short.validation["shortened"]
-    assert 0.0 <= record["beta"] < 1.0
+    assert len(record["beta"]) == problem.n_arms
+    assert all(0.0 <= b <= 1.0 for b in record["beta"]) and min(record["beta"]) < 1.0
     assert record["path_length_before"] == pytest.approx(wide.path_length(), abs=1e-3)
     assert short.path_length() == pytest.approx(record["path_length_after"], abs=1e-3)
     assert short.path_length() < wide.path_length() - 0.1  # rad: the detour really shrank
@@ -74,14 +73,13 @@ def test_shortened_plan_is_valid_shorter_and_one_motion(detour):
 def test_a_straight_plan_and_a_moving_start_are_left_alone(detour):
     problem, wide, _ = detour
     validator = CellValidator(problem, CellCollision(problem))
-    start, goal = wide.q[0], _goal(problem)
-    straight = shrunk(wide, start, goal, 0.0)
-    on_chord = replace(wide, q=straight[0], qd=straight[1], qdd=straight[2])
+    goal = _goal(problem)
+    on_chord = shrunk((wide.q, wide.qd, wide.qdd), goal, 0.0)
     assert shorten(on_chord, goal, validator) is None  # nothing to gain
-    moving = replace(wide, qd=wide.qd.copy())
-    moving.qd[0, 0, 0] = 0.1
+    moving = wide.qd.copy()
+    moving[0, 0, 0] = 0.1
     with pytest.raises(ValueError, match="at rest"):
-        shorten(moving, goal, validator)
+        shorten((wide.q, moving, wide.qdd), goal, validator)
 
 
 def test_no_valid_shrink_keeps_the_plan(detour):
@@ -90,5 +88,42 @@ def test_no_valid_shrink_keeps_the_plan(detour):
     problem, wide, _ = detour
     tight = CellValidator(problem, CellCollision(problem), clearance=1.0)
     before = wide.q.copy()
-    assert shorten(wide, _goal(problem), tight) is None
+    assert shorten((wide.q, wide.qd, wide.qdd), _goal(problem), tight) is None
     np.testing.assert_array_equal(wide.q, before)
+
+
+def test_the_solver_validates_its_own_trajectory_when_the_refinement_fails(detour):
+    """``ILQGameSolver.refine`` is tried first; once it fails, the trajectory validates itself
+    and the refinement is only tried on valid ones: the plan is the game's own here."""
+    from planner.solver import ILQGameSolver
+    from planner.solver import plan as game_plan
+
+    problem = detour[0]
+    calls = []
+
+    def refuse(q, qd, qdd):
+        calls.append(q.copy())
+        return None
+
+    solver = ILQGameSolver(problem)
+    solver.refine = refuse
+    refused = solver.solve()
+    pure = game_plan(problem)
+    assert refused.success and "shortened" not in refused.validation
+    np.testing.assert_array_equal(refused.q, pure.q)
+    assert 1 <= len(calls) <= 2  # first at the first convergence, then once the plan is valid
+
+    slight = shrunk((pure.q, pure.qd, pure.qdd), _goal(problem), 0.9)
+    assert ILQGameSolver(problem).validator.validate(*slight).valid  # (on this instance)
+
+    def a_little(q, qd, qdd):
+        motion = shrunk((q, qd, qdd), _goal(problem), 0.9)
+        report = solver.validator.validate(*motion)
+        return (motion, report, {"shortened": {"beta": [0.9] * problem.n_arms}}) if report.valid else None
+
+    solver = ILQGameSolver(problem)
+    solver.refine = a_little
+    shrunk_plan = solver.solve()
+    assert shrunk_plan.success and shrunk_plan.validation["shortened"]["beta"] == [0.9] * problem.n_arms
+    np.testing.assert_allclose(shrunk_plan.q, slight[0], atol=1e-12)  # the refinement, not the game's plan
+    assert shrunk_plan.path_length() < pure.path_length()

@@ -71,7 +71,7 @@ def test_easy_instance_ends_in_the_first_stage_like_the_pure_game():
     assert [s["route"] for s in result.validation["strategy"]["stages"]] == ["ilq:straight"]
     # by default that plan is then shortened (planner.shorten): the same start, a shorter path
     short = plan(problem)
-    assert short.success and short.validation["shortened"]["beta"] < 1.0
+    assert short.success and min(short.validation["shortened"]["beta"]) < 1.0
     np.testing.assert_array_equal(short.q[0], pure.q[0])
     assert short.path_length() < pure.path_length()
 
