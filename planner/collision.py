@@ -95,11 +95,6 @@ class _Geometry:
     exact_below: float  # exact distances below this bounding-sphere gap
     times: np.ndarray | None = None  # (M,) s: when each configuration is (moving spheres; None: 0)
 
-    @cached_property
-    def link_pose(self) -> np.ndarray:
-        """(M, N, C, 4, 4) each capsule's link pose (a copy: only the coal obstacles need it)."""
-        return self.poses[:, :, self.capsule_joint]
-
 
 class CellCollision:
     """Collision model of one problem's cell (arms at their bases, floor, obstacles).
@@ -410,11 +405,11 @@ class CellCollision:
             d_coal = gap.copy()
             close = np.argwhere(gap < min(geo.exact_below, self.cull_distance))
             if len(close):
-                cap_pose = geo.link_pose[:, :, mv] @ self._capsule_frames[:, mv]  # (M, N, Cm, 4, 4)
+                t_, a_, c_ = close[:, 0], close[:, 1], mv[close[:, 2]]  # the close entries' poses only
+                cap_pose = geo.poses[t_, a_, geo.capsule_joint[c_]] @ self._capsule_frames[a_, c_]
                 req, res = self._request, self._result
                 tf = coal.Transform3s()
-                for (t, a, c, o) in close:
-                    pose = cap_pose[t, a, c]
+                for pose, (t, a, c, o) in zip(cap_pose, close):
                     tf.setRotation(pose[:3, :3])
                     tf.setTranslation(pose[:3, 3])
                     res.clear()

@@ -29,13 +29,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .validate import CellValidator, ValidationReport
+from .validate import CellValidator, ValidationReport, per_config_minimum
 
 KNOT_MARGIN = 0.004  # m beyond the clearance the bisection asks of the knots: the motion
 # between knots dips a few mm below them, which the final validation would otherwise reject
 MIN_GAIN = 0.01  # plans within this share of their straight line are left alone (little to gain)
 BISECTIONS = 4  # one beta for every arm, to 1/16
 ARM_BISECTIONS = 2  # then each arm's below that, to a quarter of it,
+SUSPECTS = 6  # failing knots a trial checks first
 ARM_PASS_ABOVE = 0.02  # when the common factor leaves the path longer than this share of the line
 
 
@@ -104,12 +105,25 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
     clear_to = validator.clearance + KNOT_MARGIN
     trials = 0
 
+    def least(q: np.ndarray, knots: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Each knot's smallest distance (exact below what the knots must keep)."""
+        return per_config_minimum(cell.evaluate(q[knots], gradients=False, exact_below=clear_to,
+                                                times=times[knots]))
+
+    # What every knot must keep: the clearance plus the margin, or what the motion itself keeps
+    # there if that is less (a start or goal may be that close; the validator has the last word).
+    need = np.minimum(clear_to, least(motion[0]))
+    suspects = np.zeros(0, dtype=int)  # knots that failed a trial: where the next one fails first
+
     def knots_keep(beta: np.ndarray) -> bool:
+        nonlocal suspects
         q = shrunk(motion, goal, beta)[0]
-        dist = cell.evaluate(q, gradients=False, exact_below=clear_to, times=times)
-        # the validator's knot rule (a start or goal inside the clearance may stay so near it),
-        # with the margin on top
-        return validator.knots_clear(dist, q, margin=KNOT_MARGIN)
+        if len(suspects) and np.any(least(q, suspects) < need[suspects]):
+            return False  # a trial that fails mostly fails where the last one did
+        short = np.nonzero(least(q) < need)[0]
+        if len(short):
+            suspects = short[:SUSPECTS]
+        return not len(short)
 
     def bisect(beta: np.ndarray, arms: slice | int, steps: int) -> np.ndarray:
         """beta with ``arms``' factor bisected ``steps`` times below its value (kept)."""

@@ -65,7 +65,7 @@ class ValidationReport:
             "relaxed")}
 
 
-def _per_config_minimum(dist) -> np.ndarray:
+def per_config_minimum(dist) -> np.ndarray:
     """Smallest distance of every configuration of a batch (over all pair groups)."""
     groups = [g.d.reshape(g.d.shape[0], -1).min(axis=1)
               for g in (dist.self_, dist.inter, dist.env) if g.d.size]
