@@ -16,8 +16,8 @@ qdd map by M_i too, so the knots stay consistent, the start state is kept (the s
 rest) and the goal error can only shrink (M_i maps goal - start onto itself). The map from the
 plan shrunk by beta to the one shrunk by beta' < beta is M_i(beta' / beta), a contraction, so
 the path length can only fall as beta does. One beta for every arm is bisected on the knot
-distances first (cheap: one distance pass per trial), then each arm's below that (one arm may
-need its detour where another does not); then the whole motion is validated as every plan is
+distances first (cheap: one distance pass per trial), then, for each arm still more than 2 %
+off its line, that arm's below it (one arm may need its detour where another does not); then the whole motion is validated as every plan is
 (limits, continuous collisions). If that fails, the common beta alone, then halfway back to
 1, are tried; if they fail too the plan is kept as it was.
 """
@@ -37,7 +37,7 @@ MIN_GAIN = 0.01  # plans within this share of their straight line are left alone
 BISECTIONS = 4  # one beta for every arm, to 1/16
 ARM_BISECTIONS = 2  # then each arm's below that, to a quarter of it,
 SUSPECTS = 6  # failing knots a trial checks first
-ARM_PASS_ABOVE = 0.02  # when the common factor leaves the path longer than this share of the line
+ARM_PASS_ABOVE = 0.02  # for the arms the common factor leaves longer than this share of their line
 
 
 @dataclass(frozen=True)
@@ -148,9 +148,13 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
     n = start.shape[0]
     together = bisect(np.ones(n), slice(None), BISECTIONS)  # every arm by one factor first
     each = together
-    if n > 1 and length(together) > straight * (1.0 + ARM_PASS_ABOVE):
-        for arm in range(n):  # then each arm on its own (one may need its detour, another not)
-            each = bisect(each, arm, ARM_BISECTIONS)
+    if n > 1:  # then each arm still well off its own line on its own (one may need its
+        # detour where another does not)
+        q = shrunk(motion, goal, together)[0]
+        own = np.linalg.norm(np.diff(q, axis=0), axis=-1).sum(axis=0)  # (N,) each arm's path
+        chord = np.linalg.norm(goal - start, axis=-1)
+        for arm in np.nonzero(own > chord * (1.0 + ARM_PASS_ABOVE))[0]:
+            each = bisect(each, int(arm), ARM_BISECTIONS)
     tried: list[np.ndarray] = []
     for beta in (each, together, 0.5 * (together + 1.0)):
         if np.all(beta >= 1.0):
