@@ -17,9 +17,10 @@ rest) and the goal error can only shrink (M_i maps goal - start onto itself). Th
 plan shrunk by beta to the one shrunk by beta' < beta is M_i(beta' / beta), a contraction, so
 the path length can only fall as beta does. One beta for every arm is bisected on the knot
 distances first (cheap: one distance pass per trial), then, for each arm still more than 2 %
-off its line, that arm's below it (one arm may need its detour where another does not); then the whole motion is validated as every plan is
-(limits, continuous collisions). If that fails, the common beta alone, then halfway back to
-1, are tried; if they fail too the plan is kept as it was.
+off its line, that arm's below it (one arm may need its detour where another does not); then
+the whole motion is validated as every plan is (limits, continuous collisions). If that
+fails, the common beta alone, then halfway back to 1, are tried; if they fail too the plan is
+kept as it was.
 """
 
 from __future__ import annotations
