@@ -21,12 +21,14 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
    motion validates, else rest-to-rest along every segment (``rrt-polyline``, exactly the
    polyline the edge checks proved clear).
 
-Shortening (``StrategyOptions.shorten``, on by default): a valid plan that starts at rest is
-then shrunk toward every arm's straight line as far as the validator allows
-(``planner.shorten``: one constant affine map per arm, so the motion stays one double-integrator
-motion with the same start and goal; ``validation['shortened']`` says by how much). The game's
-detours are wider than they need to be (its control cost hardly sees a broad one); a re-solve
-from a moving start is not shortened (the map would change the start velocity).
+Shortening (``StrategyOptions.shorten``, on by default): every game of a problem that starts at
+rest gets ``ILQGameSolver.refine`` = its converged trajectory shrunk toward every arm's straight
+line as far as the validator allows (``planner.shorten``: one constant affine map per arm, so
+the motion stays one double-integrator motion with the same start and goal), validated in the
+trajectory's place; ``validation['shortened']`` says by how much. The game's detours are wider
+than they need to be (its control cost hardly sees a broad one); a re-solve from a moving
+start is not shortened (the map would change the start velocity), nor is a sampling path
+itself (stage 3: already shortcut).
 
 Horizon: a sampling path that does not fit in the problem's horizon within the velocity and
 acceleration limits is timed at its own, longer duration (whole steps of the problem's dt) and
