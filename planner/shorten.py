@@ -2,8 +2,8 @@
 
 The game's solutions are smooth but often wide: its control cost (squared accelerations) barely
 notices a broad detour, so an arm that had to leave the straight line to pass something keeps a
-larger sideways excursion than it needs (on problems over the full joint ranges a median of
-1.4 rad at its widest, path length / straight line 1.066 on ring2).
+larger sideways excursion than it needs (BENCHMARKS.md, "Shortening": over the full joint
+ranges, path length / straight line 1.058-1.069 without this, 1.026-1.046 with it).
 
 The shortening map, per arm i with chord c_i = goal_i - start_i and P_i the projector onto it
 (0 when the arm does not move), is the constant affine map
