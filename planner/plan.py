@@ -10,6 +10,11 @@ from typing import Any
 import numpy as np
 
 
+def path_length(q: np.ndarray) -> float:
+    """Cumulative joint-space path length of knots q (T+1, N, 6) over all arms (rad)."""
+    return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=-1)))
+
+
 @dataclass
 class Plan:
     """A plan: knots at t = k dt, k = 0..T, for every arm, plus how it was obtained.
@@ -44,7 +49,7 @@ class Plan:
 
     def path_length(self) -> float:
         """Cumulative joint-space path length over all arms (rad), the paper's PL."""
-        return float(np.sum(np.linalg.norm(np.diff(self.q, axis=0), axis=-1)))
+        return path_length(self.q)
 
     def straight_line_length(self) -> float:
         """Joint-space distance from start to end, summed over arms (rad)."""

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .plan import path_length
 from .validate import CellValidator, ValidationReport, per_config_minimum
 
 KNOT_MARGIN = 0.004  # m beyond the clearance the bisection asks of the knots: the motion
@@ -80,11 +81,6 @@ def shrunk(motion: Motion, goal: np.ndarray, beta: float | np.ndarray) -> Motion
         return np.ascontiguousarray(np.einsum("nij,tnj->tni", M, x))
 
     return start + mapped(q - start), mapped(qd), mapped(qdd)
-
-
-def path_length(q: np.ndarray) -> float:
-    """Joint-space path length over all arms (rad), as ``Plan.path_length``."""
-    return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=-1)))
 
 
 def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
@@ -143,9 +139,6 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
         out[arms] = hi
         return out
 
-    def length(beta: np.ndarray) -> float:
-        return path_length(shrunk(motion, goal, beta)[0])
-
     n = start.shape[0]
     together = bisect(np.ones(n), slice(None), BISECTIONS)  # every arm by one factor first
     each = together
@@ -167,6 +160,6 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
         arrays = shrunk(motion, goal, beta)
         report = validator.validate(*arrays)
         if report.valid:
-            return arrays, report, Shortening(tuple(float(b) for b in beta), before, length(beta),
+            return arrays, report, Shortening(tuple(float(b) for b in beta), before, path_length(arrays[0]),
                                               trials, time.perf_counter() - started)
     return None

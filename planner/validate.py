@@ -166,16 +166,12 @@ class CellValidator:
                              + " and ".join(where))
         return notes
 
-    def knots_clear(self, dist, q: np.ndarray, margin: float = 0.0) -> bool:
-        """Every pair keeps what it must at every knot (the solver's quick check); ``margin``
-        (m) more where that is the clearance (not where a start or goal inside it is allowed)."""
+    def knots_clear(self, dist, q: np.ndarray) -> bool:
+        """Every pair keeps what it must at every knot (the solver's quick check)."""
         if not self.relaxing:
-            return bool(dist.minimum() >= self.clearance + margin)
+            return bool(dist.minimum() >= self.clearance)
         for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
-            thr = self.thresholds(group, pd.d, q)
-            if margin:
-                thr = np.where(np.asarray(thr) >= self.clearance, thr + margin, thr)
-            if pd.d.size and np.any(pd.d < thr):
+            if pd.d.size and np.any(pd.d < self.thresholds(group, pd.d, q)):
                 return False
         return True
 
