@@ -83,6 +83,12 @@ def shrunk(motion: Motion, goal: np.ndarray, beta: float | np.ndarray) -> Motion
     return start + mapped(q - start), mapped(qd), mapped(qdd)
 
 
+def worth_shortening(q: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether a path q (T+1, N, 6) is more than ``MIN_GAIN`` longer than its straight lines."""
+    straight = float(np.sum(np.linalg.norm(goal - q[0], axis=-1)))
+    return path_length(q) > straight * (1.0 + MIN_GAIN)
+
+
 def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
             ) -> tuple[Motion, ValidationReport, Shortening] | None:
     """The shortest valid shrink of a motion that starts at rest (``validator``'s problem, at
@@ -93,9 +99,8 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
         raise ValueError("shorten: the motion must start at rest (a moving start's velocity "
                          "would change under the map)")
     start = motion[0][0]
-    straight = float(np.sum(np.linalg.norm(goal - start, axis=-1)))
     before = path_length(motion[0])
-    if before <= straight * (1.0 + MIN_GAIN):
+    if not worth_shortening(motion[0], goal):
         return None
     cell = validator.cell
     times = np.arange(motion[0].shape[0]) * validator.problem.dt

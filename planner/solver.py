@@ -38,6 +38,14 @@ class PlannerOptions:
     convergence_threshold: float = 0.1  # rad: largest joint change between iterates
     initial_step: float = 1.0  # eta for the first line-search trial
     line_search_steps: int = 10  # halvings of eta before the step is given up
+    # The first trial at twice the eta the last iteration kept (at most initial_step) instead of
+    # initial_step: an iterate that needed short steps mostly needs them next (fewer rejected
+    # trials, each a full cost evaluation). Convergence is judged on the full step either way.
+    adaptive_step: bool = False
+    # With a refinement (``ILQGameSolver.refine``): the first knot-feasible iterate whose step was
+    # below this (rad) is handed to it before the game converges (once per initialization; it
+    # validates what it returns and may decline). None: at convergence only.
+    refine_step: float | None = None
     # Initial strategies tried in turn until one converges to a valid plan, all within the one
     # iteration and time budget: "straight" (rest-to-rest line to the goal), "retract" (via
     # each arm pointing straight up, halfway), "rest" (stay at the start).
@@ -172,9 +180,11 @@ class _Attempt:
         return (r.valid, r.collision_free, r.min_distance)
 
 
-# A converged trajectory's (q, qd, qdd) -> a valid refinement of it: ((q, qd, qdd), its
-# ValidationReport, notes for the plan's validation), or None to validate the trajectory itself.
-Refine = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple | None]
+# A knot-feasible trajectory's (q, qd, qdd) and whether the game has not converged yet (early)
+# -> a valid refinement of it: ((q, qd, qdd), its ValidationReport, notes for the plan's
+# validation), or None: at convergence, validate the trajectory itself; early, iterate on (an
+# early refinement also returns None when it is not good enough to end the game there).
+Refine = Callable[[np.ndarray, np.ndarray, np.ndarray, bool], tuple | None]
 
 
 class ILQGameSolver:
@@ -256,20 +266,24 @@ class ILQGameSolver:
         X = rollout_open_loop(x0, U, p.dt, N)
         ev = self.cost.evaluate(X, U)
         merit = float(ev.costs.sum())
-        escalations, converged, report, notes = 0, False, None, {}
+        escalations, converged, finished, report, notes = 0, False, False, None, {}
         refine_first = self.refine is not None
+        early_tried = o.refine_step is None or self.refine is None
+        first_eta = o.initial_step  # the line search's first trial
         message = "iteration limit reached"
         while not budget.exhausted():
             budget.used += 1
             report = None
             strategy = solve_lq_game(self._local_game(ev))
-            eta, accepted, change = o.initial_step, None, None
+            eta, accepted = first_eta, None
             q_old, _ = split_state(X, N)
+            # Convergence is judged on the full LQ step, not on the step the line search kept:
+            # a short accepted step says nothing about stationarity.
+            full = _rollout(strategy, X, U, o.initial_step, p.dt)[0] if eta != o.initial_step else None
+            change = None if full is None else float(np.max(np.abs(split_state(full, N)[0] - q_old)))
             for _ in range(o.line_search_steps):
                 Xn, Un = _rollout(strategy, X, U, eta, p.dt)
                 if change is None:
-                    # Convergence is judged on the full LQ step, not on the step the line
-                    # search kept: a short accepted step says nothing about stationarity.
                     change = float(np.max(np.abs(split_state(Xn, N)[0] - q_old)))
                 evn = self.cost.evaluate(Xn, Un)
                 if float(evn.costs.sum()) < merit:
@@ -284,6 +298,8 @@ class ILQGameSolver:
                 step = float(np.max(np.abs(split_state(accepted[0], N)[0] - q_old)))
                 X, U, ev = accepted
                 merit = float(ev.costs.sum())
+            if o.adaptive_step and accepted is not None:
+                first_eta = min(o.initial_step, 2.0 * eta)
             if on_iteration is not None:
                 q, qd = split_state(X, N)
                 on_iteration(IterationRecord(budget.used, ev.costs.copy(), eta, change, q.copy(),
@@ -291,7 +307,18 @@ class ILQGameSolver:
                                              time.perf_counter() - start_time,
                                              self.cost.collision_scale))
             stationary = change < o.convergence_threshold or accepted is None
-            if (stationary or step < o.convergence_threshold) and self._knot_feasible(X, ev):
+            converging = stationary or step < o.convergence_threshold
+            if (not converging and not early_tried and step < o.refine_step
+                    and self._knot_feasible(X, ev)):
+                early_tried = True  # one try: each costs a validation
+                refined = self._refined(X, U, early=True)
+                if refined is not None:
+                    X, U, report, notes = refined
+                    ev = self.cost.evaluate(X, U, derivatives=False)  # the costs of the plan
+                    finished, message = True, f"refined before convergence (step {step:.3f} rad)"
+                    break
+                continue
+            if converging and self._knot_feasible(X, ev):
                 # The refinement first (its validation stands for the trajectory's) until it
                 # fails once; then only on trajectories that validated themselves (a solve that
                 # keeps converging into contact between knots would pay for it every time).
@@ -305,7 +332,7 @@ class ILQGameSolver:
                     X, U, report, notes = refined
                     ev = self.cost.evaluate(X, U, derivatives=False)  # the costs of the plan
                 if report.valid:
-                    converged, message = True, "converged"
+                    finished, converged, message = True, True, "converged"
                     break
             if stationary:
                 sampled_contact = not self.validator.knots_clear(ev.distances, ev.samples)
@@ -314,7 +341,7 @@ class ILQGameSolver:
                     # The contact falls between the cost's collision samples: sample finer.
                     self.cost.substeps *= 2
                     ev = self.cost.evaluate(X, U)
-                    merit = float(ev.costs.sum())
+                    merit, first_eta = float(ev.costs.sum()), o.initial_step  # a new cost
                 elif escalations < o.max_escalations and (colliding or accepted is None):
                     # Stuck: in contact, or at a point where no step lowers the cost without
                     # meeting the goal. Raise the violated term's weight and go on.
@@ -324,21 +351,21 @@ class ILQGameSolver:
                     else:
                         self.cost.terminal_scale *= o.collision_escalation
                     ev = self.cost.evaluate(X, U)
-                    merit = float(ev.costs.sum())
+                    merit, first_eta = float(ev.costs.sum()), o.initial_step
                 elif accepted is None or colliding:
                     message = "converged in collision" if colliding else "no descent step"
                     break
         else:
             if time.perf_counter() > budget.deadline:
                 message = "time limit reached"
-        if report is None or not converged:
+        if report is None or not finished:
             report = self._validate(X, U)
-        return _Attempt(X, U, ev, report, converged, message, notes=notes if converged else {})
+        return _Attempt(X, U, ev, report, converged, message, notes=notes if finished else {})
 
-    def _refined(self, X: np.ndarray, U: np.ndarray) -> tuple | None:
+    def _refined(self, X: np.ndarray, U: np.ndarray, early: bool = False) -> tuple | None:
         """``refine`` of a trajectory as (X, U, report, notes), or None."""
         N = self.problem.n_arms
-        out = self.refine(*split_state(X, N), U.reshape(-1, N, DOF))
+        out = self.refine(*split_state(X, N), U.reshape(-1, N, DOF), early)
         if out is None:
             return None
         (q, qd, qdd), report, notes = out

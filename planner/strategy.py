@@ -4,8 +4,9 @@ Stages, in one time budget (``StrategyOptions.time_limit``):
 
 1. ``ilq:straight`` / ``ilq:retract`` -- the ILQ game from its default initializations
    (``PlannerOptions.initializations``) in turn, each with at most ``game_iterations``
-   iterations, all within ``game_time_share`` of the time limit. Most instances end here,
-   exactly as the pure game would solve them (the same iterates, the same plan).
+   iterations, all within ``game_time_share`` of the time limit. Most instances end here.
+   The game is the pure game's but for its line search (``adaptive_step``: each starts at
+   twice the step the last one kept, fewer rejected trials) and where it may stop (below).
 2. ``ilq:rrt-warm`` -- when the game has not reached a validated plan: a collision-free path
    from RRT-Connect over the stacked joint space (``planner.motion.sampling``, seeded per problem,
    shortcut), timed onto the problem's knots (one rest-to-rest profile along the path, fitted to
@@ -28,7 +29,12 @@ the motion stays one double-integrator motion with the same start and goal), val
 trajectory's place; ``validation['shortened']`` says by how much. The game's detours are wider
 than they need to be (its control cost hardly sees a broad one); a re-solve from a moving
 start is not shortened (the map would change the start velocity), nor is a sampling path
-itself (stage 3: already shortcut).
+itself (stage 3: already shortcut). The game need not converge first (``shorten_step``): the
+first knot-feasible iterate whose step is below 1 rad is shortened and validated, and the game
+ends there if that plan is within ``shorten_step_excess`` (5 %) of the straight lines; else it
+iterates on to convergence as before. Most games find a collision-free shape in two or three
+iterations and spend the rest narrowing the detour, which the shortening does in one pass
+(BENCHMARKS.md, "Planning time: shortening before convergence").
 
 Horizon: a sampling path that does not fit in the problem's horizon within the velocity and
 acceleration limits is timed at its own, longer duration (whole steps of the problem's dt) and
@@ -48,8 +54,9 @@ paths start at rest, so their controls get ``solver.drift_correction`` added bef
 refines them, and a sampling path is never the plan itself (stage 3 is skipped).
 
 Hook into the solver: the stages reuse one ``ILQGameSolver`` per horizon and set its public
-``options`` (``max_iterations``, ``time_limit``, ``initializations``) before each ``solve``;
-the solver itself is unchanged.
+``options`` (``max_iterations``, ``time_limit``, ``initializations``, ``refine_step``,
+``adaptive_step``) and ``refine`` before each ``solve``; the solver's defaults are the paper's
+game.
 """
 
 from __future__ import annotations
@@ -64,9 +71,9 @@ import numpy as np
 from .motion.checker import MotionChecker, Outcome, finish_plan
 from .motion.sampling import SampledPath, SamplingSettings, sample_path
 from .motion.timing import TimedPath, retime_smooth, retime_stop
-from .plan import Plan
+from .plan import Plan, path_length
 from .problem import Problem
-from .shorten import shorten
+from .shorten import shorten, shrunk, worth_shortening
 from .solver import ILQGameSolver, IterationRecord, PlannerOptions, drift_correction
 
 ROUTES = ("ilq:straight", "ilq:retract", "ilq:rrt-warm", "rrt-smoothed", "rrt-polyline")
@@ -85,6 +92,13 @@ class StrategyOptions:
     time_limit: float = 120.0  # s, all stages together (set-up included)
     guide: bool = True  # grow the sampling trees along the game's failed trajectories first
     shorten: bool = True  # shrink a valid plan's detours toward the straight line (planner.shorten)
+    # With ``shorten``: shorten (and validate) the first knot-feasible iterate of the game whose
+    # step is below this (rad), before the game converges (``PlannerOptions.refine_step``), and
+    # end the game there if the result is within ``shorten_step_excess`` of the straight lines;
+    # None: converged iterates only.
+    shorten_step: float | None = 1.0
+    shorten_step_excess: float = 0.05
+    adaptive_step: bool = True  # the game's line search starts near the last kept step (PlannerOptions)
 
 
 @dataclass
@@ -155,9 +169,21 @@ class StrategyPlanner:
         (``planner.shorten``), validated in its place."""
         goal = np.array([a.goal for a in self.problem.arms])
 
-        def refine(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):
+        start = np.array([a.start for a in self.problem.arms])
+        straight = float(np.sum(np.linalg.norm(goal - start, axis=-1)))
+        early_bound = straight * (1.0 + self.options.shorten_step_excess)
+
+        def refine(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, early: bool = False):
+            # Early (the game not converged), only a path near its straight lines ends the game:
+            # an iterate's detour may be wider than the converged one, more than a shrink undoes.
+            if not worth_shortening(q, goal):
+                # Nothing to shorten: the trajectory as it is, if it validates.
+                report = solver.validator.validate(q, qd, qdd)
+                return ((q, qd, qdd), report, {}) if report.valid else None
+            if early and not path_length(shrunk((q, qd, qdd), goal, 0.0)[0]) <= early_bound:
+                return None  # even on its chords this iterate's path is too long
             done = shorten((q, qd, qdd), goal, solver.validator)
-            if done is None:
+            if done is None or (early and path_length(done[0][0]) > early_bound):
                 return None
             motion, report, record = done
             return motion, report, {"shortened": record.to_dict()}
@@ -172,7 +198,9 @@ class StrategyPlanner:
         seconds = self.remaining() if seconds is None else min(seconds, self.remaining())
         solver.options = replace(self.options.game, max_iterations=iterations,
                                  time_limit=max(seconds, 0.0),
-                                 initializations=(initial,) if named else ())
+                                 initializations=(initial,) if named else (),
+                                 refine_step=None if solver.refine is None else self.options.shorten_step,
+                                 adaptive_step=self.options.adaptive_step)
         t0 = time.perf_counter()
         result = solver.solve(self.counter, initial=None if named else initial)
         self.counter.advance(result.iterations)

@@ -75,8 +75,7 @@ def wait_line(proc: subprocess.Popen, prefix: str, timeout: float, lines: list[s
 @pytest.fixture(scope="module")
 def plan_run(tmp_path_factory):
     from planner.problem import load_problem
-    from planner.solver import PlannerOptions
-    from planner.solver import plan as run_planner
+    from planner.strategy import plan as run_planner
 
     tmp = tmp_path_factory.mktemp("plan")
     r = ilqarm("plan", CROSS, "--out", tmp / "plan.json", "--log-dir", tmp / "logs")
@@ -84,7 +83,7 @@ def plan_run(tmp_path_factory):
     run = only_run(tmp / "logs")
     # the planner is deterministic: the same iterations again, in memory
     records = []
-    run_planner(load_problem(CROSS), PlannerOptions(), on_iteration=records.append)
+    run_planner(load_problem(CROSS), on_iteration=records.append)  # (ilqarm plan's planner)
     return run, records, json.loads((tmp / "plan.json").read_text())
 
 

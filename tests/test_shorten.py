@@ -22,8 +22,8 @@ def detour():
     """A full-range ring2 instance (seed 0): the straight line collides, the game's plan
     detours; planned with and without shortening."""
     problem = generate("ring2", 1, seed=0, settings=GeneratorSettings(joint_range="full"))[0]
-    wide = plan(problem, StrategyOptions(shorten=False))
-    short = plan(problem)
+    wide = plan(problem, StrategyOptions(shorten=False, adaptive_step=False))
+    short = plan(problem, StrategyOptions(shorten_step=None, adaptive_step=False))  # at convergence
     assert wide.success and short.success
     return problem, wide, short
 
@@ -101,7 +101,7 @@ def test_the_solver_validates_its_own_trajectory_when_the_refinement_fails(detou
     problem = detour[0]
     calls = []
 
-    def refuse(q, qd, qdd):
+    def refuse(q, qd, qdd, early=False):
         calls.append(q.copy())
         return None
 
@@ -116,7 +116,7 @@ def test_the_solver_validates_its_own_trajectory_when_the_refinement_fails(detou
     slight = shrunk((pure.q, pure.qd, pure.qdd), _goal(problem), 0.9)
     assert ILQGameSolver(problem).validator.validate(*slight).valid  # (on this instance)
 
-    def a_little(q, qd, qdd):
+    def a_little(q, qd, qdd, early=False):
         motion = shrunk((q, qd, qdd), _goal(problem), 0.9)
         report = solver.validator.validate(*motion)
         return (motion, report, {"shortened": {"beta": [0.9] * problem.n_arms}}) if report.valid else None
@@ -127,3 +127,95 @@ def test_the_solver_validates_its_own_trajectory_when_the_refinement_fails(detou
     assert shrunk_plan.success and shrunk_plan.validation["shortened"]["beta"] == [0.9] * problem.n_arms
     np.testing.assert_allclose(shrunk_plan.q, slight[0], atol=1e-12)  # the refinement, not the game's plan
     assert shrunk_plan.path_length() < pure.path_length()
+
+
+def test_the_strategy_shortens_before_the_game_converges(detour):
+    """By default a knot-feasible iterate whose step is below ``shorten_step`` is shortened and
+    validated before the game converges: fewer iterations, a valid plan that says so, still
+    shorter than the game's converged plan."""
+    problem, wide, _ = detour
+    early = plan(problem, StrategyOptions(adaptive_step=False))
+    assert early.success and early.validation["valid"]
+    assert not early.converged and "refined before convergence" in early.message
+    assert early.iterations < wide.iterations
+    assert min(early.validation["shortened"]["beta"]) < 1.0
+    assert early.path_length() < wide.path_length() - 0.1
+    report = CellValidator(problem, CellCollision(problem)).validate(early.q, early.qd, early.qdd)
+    assert report.valid, report.issues
+    assert not check_plan(early).violations
+
+
+def test_an_iterate_with_nothing_to_shorten_is_taken_as_it_is_when_valid(detour):
+    """The strategy's refinement of a trajectory already on its straight lines: the trajectory
+    itself with its validation when valid, None (nothing valid) when not."""
+    from planner.strategy import StrategyPlanner
+
+    problem, wide, _ = detour
+    planner = StrategyPlanner(problem)
+    solver = planner._solver(problem.steps)
+    goal = _goal(problem)
+    on_chord = shrunk((wide.q, wide.qd, wide.qdd), goal, 0.0)  # the straight lines collide here
+    assert solver.refine(*on_chord) is None
+    done = solver.refine(wide.q, wide.qd, wide.qdd)  # the wide plan: shortened
+    assert done is not None and done[1].valid and "shortened" in done[2]
+    far = CellValidator(problem, CellCollision(problem), clearance=0.0)
+    tail = (wide.q[-3:], np.zeros_like(wide.qd[-3:]), np.zeros_like(wide.qdd[-2:]))
+    tail = (np.repeat(wide.q[-1:], 3, axis=0), tail[1], tail[2])  # at rest at the goal: no path at all
+    solver.validator = far
+    motion, report, notes = solver.refine(*tail)
+    assert report.valid and notes == {} and motion[0] is tail[0]
+
+
+def test_the_solver_hands_one_iterate_to_the_refinement_before_it_converges(detour):
+    """With ``PlannerOptions.refine_step`` the first knot-feasible iterate whose step is below it
+    goes to the refinement (``early`` True): declined, the game goes on to its own converged
+    plan; accepted, the solve ends there with a valid plan that says it did not converge."""
+    from planner.solver import ILQGameSolver, PlannerOptions
+    from planner.solver import plan as game_plan
+
+    problem = detour[0]
+    pure = game_plan(problem)
+    seen = []
+
+    def decline_early(q, qd, qdd, early=False):
+        seen.append(early)
+        return None
+
+    solver = ILQGameSolver(problem, PlannerOptions(refine_step=10.0))
+    solver.refine = decline_early
+    declined = solver.solve()
+    assert declined.success and declined.converged
+    np.testing.assert_array_equal(declined.q, pure.q)  # the game's own iterates and plan
+    assert seen[0] is True and seen.count(True) == 1  # one early try per initialization
+
+    def take_early(q, qd, qdd, early=False):
+        report = solver.validator.validate(q, qd, qdd)
+        return ((q, qd, qdd), report, {"early": early}) if early and report.valid else None
+
+    solver = ILQGameSolver(problem, PlannerOptions(refine_step=10.0))
+    solver.refine = take_early
+    taken = solver.solve()
+    assert taken.success and not taken.converged and "refined before convergence" in taken.message
+    assert taken.validation["early"] is True and taken.iterations < pure.iterations
+    assert CellValidator(problem, CellCollision(problem)).validate(taken.q, taken.qd, taken.qdd).valid
+
+
+def test_the_adaptive_line_search_judges_convergence_on_the_full_step(detour):
+    """``adaptive_step``: each line search starts at twice the step the last one kept (at most
+    1), so a kept step never more than doubles; convergence is still judged on the full LQ step
+    (here the first iterations keep the same steps either way, so both runs see the same full
+    steps, although the adaptive one's third line search starts at a quarter)."""
+    from planner.solver import PlannerOptions
+    from planner.solver import plan as game_plan
+
+    problem = detour[0]
+    records = {False: [], True: []}
+    for adaptive in (False, True):
+        result = game_plan(problem, PlannerOptions(adaptive_step=adaptive), on_iteration=records[adaptive].append)
+        assert result.success and result.converged
+    kept = {a: [r.step_size for r in rs] for a, rs in records.items()}
+    assert all(b <= 2 * a for a, b in zip(kept[True], kept[True][1:]))
+    assert any(b > 2 * a for a, b in zip(kept[False], kept[False][1:]))  # (the reference jumps back to 1)
+    assert kept[True][:2] == kept[False][:2] and kept[True][1] < 0.5
+    for a, b in zip(records[True][:3], records[False][:3]):
+        assert a.convergence == pytest.approx(b.convergence, rel=1e-9)

@@ -64,7 +64,8 @@ def test_refined_plan_is_shorter_than_the_sampling_path(stuck, stuck_plan):
 
 def test_easy_instance_ends_in_the_first_stage_like_the_pure_game():
     problem = load_problem(Path(__file__).resolve().parents[1] / "configs/problems/dual_ur5e_cross.toml")
-    result = plan(problem, StrategyOptions(shorten=False))
+    # the pure game's line search and no shortening: the pure game's iterates exactly
+    result = plan(problem, StrategyOptions(shorten=False, adaptive_step=False))
     pure = game_plan(problem)
     assert result.success and result.route == pure.route == "ilq:straight"
     np.testing.assert_array_equal(result.q, pure.q)  # the same iterates, the same plan
