@@ -89,11 +89,14 @@ def worth_shortening(q: np.ndarray, goal: np.ndarray) -> bool:
     return path_length(q) > straight * (1.0 + MIN_GAIN)
 
 
-def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
+def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator,
+            longest: float | None = None, fallbacks: bool = True
             ) -> tuple[Motion, ValidationReport, Shortening] | None:
     """The shortest valid shrink of a motion that starts at rest (``validator``'s problem, at
     its dt): the shrunk motion, its validation and what was done; None when the motion is left
-    as it is (nothing to gain, or no shrink validates)."""
+    as it is (nothing to gain, or no shrink validates). ``longest``: a shrink with a longer
+    path (rad) is not wanted (not validated); ``fallbacks`` False: only the shortest shrink the
+    knots allow is validated (not the common factor, then halfway back to 1, after it)."""
     started = time.perf_counter()
     if np.any(motion[1][0]):
         raise ValueError("shorten: the motion must start at rest (a moving start's velocity "
@@ -155,16 +158,19 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator
         for arm in np.nonzero(own > chord * (1.0 + ARM_PASS_ABOVE))[0]:
             each = bisect(each, int(arm), ARM_BISECTIONS)
     tried: list[np.ndarray] = []
-    for beta in (each, together, 0.5 * (together + 1.0)):
+    for beta in (each, together, 0.5 * (together + 1.0))[:3 if fallbacks else 1]:
         if np.all(beta >= 1.0):
             break
         if any(np.array_equal(beta, t) for t in tried):
             continue
         tried.append(beta)
-        trials += 1
         arrays = shrunk(motion, goal, beta)
+        length = path_length(arrays[0])
+        if longest is not None and length > longest:
+            break  # the later ones are longer still
+        trials += 1
         report = validator.validate(*arrays)
         if report.valid:
-            return arrays, report, Shortening(tuple(float(b) for b in beta), before, path_length(arrays[0]),
+            return arrays, report, Shortening(tuple(float(b) for b in beta), before, length,
                                               trials, time.perf_counter() - started)
     return None

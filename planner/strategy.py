@@ -182,8 +182,9 @@ class StrategyPlanner:
                 return ((q, qd, qdd), report, {}) if report.valid else None
             if early and not path_length(shrunk((q, qd, qdd), goal, 0.0)[0]) <= early_bound:
                 return None  # even on its chords this iterate's path is too long
-            done = shorten((q, qd, qdd), goal, solver.validator)
-            if done is None or (early and path_length(done[0][0]) > early_bound):
+            done = shorten((q, qd, qdd), goal, solver.validator,
+                           **({"longest": early_bound, "fallbacks": False} if early else {}))
+            if done is None:
                 return None
             motion, report, record = done
             return motion, report, {"shortened": record.to_dict()}
