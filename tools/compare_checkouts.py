@@ -3,13 +3,17 @@
     git worktree add /tmp/old <commit>
     python tools/compare_checkouts.py /tmp/old . problems/*.toml --out compare.jsonl
     python tools/compare_checkouts.py /tmp/old . problems/ --planner ilq --time-limit 10
+    python tools/compare_checkouts.py /tmp/old . inst/* --repeat 3   # fastest of 3 per checkout
 
 Each checkout runs in its own long-lived worker process (its own code, its own compiled
 kernels, warmed up on the first problem before timing starts); the problems are handed to the
 two workers alternately, one at a time, so both see the same machine load. For each problem
 and checkout: whether the problem loads (a model may refuse a start or goal the other accepts),
 success, planning time, iterations, path length. Prints the paired per-problem ratio of
-planning times (new / old) over the problems both solve, the medians and the success rates.
+planning times (new / old) over the problems both solve, the medians and the success rates,
+in all and per directory of problems (a scenario). With ``--repeat K`` each checkout plans each
+problem K times, the two alternating, and its fastest time counts (the plans are deterministic:
+the same plan every time; short noise on a shared machine hits single runs, rarely all K).
 """
 
 from __future__ import annotations
@@ -75,7 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planner", choices=("strategy", "ilq"), default="strategy")
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--out", type=Path, help="per-problem results (JSON lines)")
+    ap.add_argument("--repeat", type=int, default=1, help="plans per problem and checkout; the fastest counts")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     files = []
     for p in args.problems:
         files += sorted(p.glob("*.toml")) if p.is_dir() else [p]
@@ -90,8 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     for k, f in enumerate(files):
         order = ("old", "new") if k % 2 == 0 else ("new", "old")
         row = {"problem": str(f)}
-        for name in order:
-            row[name] = workers[name].plan(f)
+        for _ in range(args.repeat):
+            for name in order:
+                result = workers[name].plan(f)
+                kept = row.get(name)
+                if kept is None or result.get("planning_time_s", 0.0) < kept.get("planning_time_s", 0.0):
+                    row[name] = result
         rows.append(row)
         if out:
             out.write(json.dumps(row) + "\n")
@@ -113,7 +124,36 @@ def main(argv: list[str] | None = None) -> int:
         print(f"both solve {len(both)}: median PT old {old_pt * 1e3:.1f} ms, new {new_pt * 1e3:.1f} ms; "
               f"paired ratio new/old median {np.median(ratio):.3f} (p25 {np.percentile(ratio, 25):.3f}, "
               f"p75 {np.percentile(ratio, 75):.3f})")
+    print(scenario_table(rows))
     return 0
+
+
+def scenario_table(rows: list[dict]) -> str:
+    """Per directory of problems (a scenario), a markdown table: solved old / new, median and
+    mean PT, the paired ratio (p25-p75), mean iterations and mean path length over the problems
+    both solve."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(Path(r["problem"]).parent.name, []).append(r)
+    lines = ["| problems | solved old / new | PT median old / new (ms) | PT mean old / new (ms) | "
+             "paired ratio new / old (p25-p75) | iterations old / new | path length old / new (rad) |",
+             "|---|---|---:|---:|---:|---|---|"]
+    for name, rs in groups.items():
+        solved = [sum(bool(r[k].get("success")) for r in rs) for k in ("old", "new")]
+        both = [r for r in rs if r["old"].get("success") and r["new"].get("success")]
+        if not both:
+            lines.append(f"| {name} | {solved[0]} / {solved[1]} | - | - | - | - | - |")
+            continue
+        col = {k: {f: np.array([r[k][f] for r in both], float)
+                   for f in ("planning_time_s", "iterations", "path_length")} for k in ("old", "new")}
+        o, n = col["old"]["planning_time_s"] * 1e3, col["new"]["planning_time_s"] * 1e3
+        ratio = n / o
+        lo, hi = col["old"]["path_length"].mean(), col["new"]["path_length"].mean()
+        lines.append(f"| {name} | {solved[0]} / {solved[1]} | {np.median(o):.1f} / {np.median(n):.1f} | "
+                     f"{o.mean():.1f} / {n.mean():.1f} | {np.median(ratio):.2f} ({np.percentile(ratio, 25):.2f}-"
+                     f"{np.percentile(ratio, 75):.2f}) | {col['old']['iterations'].mean():.1f} / "
+                     f"{col['new']['iterations'].mean():.1f} | {lo:.2f} / {hi:.2f} ({(hi / lo - 1) * 100:+.1f} %) |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
