@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -219,3 +221,39 @@ def test_the_adaptive_line_search_judges_convergence_on_the_full_step(detour):
     assert kept[True][:2] == kept[False][:2] and kept[True][1] < 0.5
     for a, b in zip(records[True][:3], records[False][:3]):
         assert a.convergence == pytest.approx(b.convergence, rel=1e-9)
+
+
+def test_shrinks_longer_than_wanted_are_not_validated_and_fallbacks_are_optional(detour):
+    """``longest``: a shrink whose path is longer is not validated (None if every candidate is);
+    ``fallbacks`` False: only the shortest shrink the knots allow is validated."""
+    problem, wide, _ = detour
+    goal = _goal(problem)
+    motion = (wide.q, wide.qd, wide.qdd)
+
+    def counting(refuse=False):
+        """A validator that counts its validations (and with ``refuse`` says no to every one)."""
+        validator = CellValidator(problem, CellCollision(problem))
+        calls = []
+        original = validator.validate
+
+        def validate(*a):
+            calls.append(1)
+            report = original(*a)
+            return replace(report, valid=False) if refuse else report
+        validator.validate = validate
+        return validator, calls
+
+    straight = float(np.sum(np.linalg.norm(goal - wide.q[0], axis=-1)))
+    validator, calls = counting()
+    assert shorten(motion, goal, validator, longest=0.999 * straight) is None and not calls
+    validator, calls = counting()
+    free = shorten(motion, goal, validator)
+    validator, calls = counting()
+    bounded = shorten(motion, goal, validator, longest=10 * straight)
+    assert free is not None and bounded is not None
+    np.testing.assert_array_equal(free[0][0], bounded[0][0])
+    # no shrink validates: with fallbacks the common factor and halfway back are tried too
+    validator, calls = counting(refuse=True)
+    assert shorten(motion, goal, validator) is None and len(calls) >= 2
+    validator, calls = counting(refuse=True)
+    assert shorten(motion, goal, validator, fallbacks=False) is None and len(calls) == 1
