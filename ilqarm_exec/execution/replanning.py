@@ -62,7 +62,10 @@ from .solve_worker import SolveWorker, WorkerError
 from .splicing import prepare_splice
 
 STRETCHES = (1.0, 1.25, 1.6)  # tail horizons tried while the executor refuses the tail's jerk
-FIRST_SOLVE_GUESS_S = 0.15  # s: the expected solve + preparation time before any was measured
+FIRST_SOLVE_GUESS_S = 0.25  # s: the expected solve + preparation time before any was measured
+# (a re-solve takes 10-40 ms and its stream 30-35 ms on a quiet machine; with the control loop,
+# the simulated cell and the recorder on the same two cores a first one was seen at 116 + ~40 ms,
+# late for 0.15 s: the running plan went on, unspliced)
 SPLICE_WAIT_S = 1.0  # s: how long to wait for the loop to take an offered splice
 PREDICTION_S = 0.6  # s: moving obstacles are kept clear of where they can be within this
 # m: the window is judged with this much more clearance, so that a moving obstacle coming
