@@ -192,6 +192,32 @@ def test_a_late_failed_or_invalid_re_solve_leaves_the_running_plan(sim_cell, cro
     assert np.max(np.abs(q_end - problem.arms[1].goal)) <= 0.01  # the old goal
 
 
+def test_a_late_splice_is_solved_once_more_from_a_later_knot(sim_cell, cross_and_plan):
+    """The first re-solve of an execution is late (a delay injected into the real worker, for
+    that solve only): the running plan goes on, the update is solved once more from the knot
+    the measured time gives, and that plan is spliced in: the arms reach the new goal."""
+    problem, plan = cross_and_plan
+    worker = SolveWorker(faults={"delay_once_s": 0.4})
+    worker.wait_ready()
+    try:
+        observer = Observer()
+        executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
+        replanner = Replanner(executor, problem, problem.robot.limits, 500.0, ReplanOptions(), worker=worker)
+        outcomes = []
+        result = execute_with(sim_cell[1], plan, [(0.5, lambda: outcomes.append(
+            replanner.submit({"goals": {"a1": NEW_GOAL_A1}})))], observer, executor=executor)
+    finally:
+        worker.close()
+    (outcome,) = outcomes
+    assert outcome.verdict == "spliced", outcome
+    assert result.succeeded and result.splices == 1, result.reason
+    events = [e.detail for e in result.events if e.kind == "resolve"]
+    assert any(d.startswith("late: splice") and "once more" in d for d in events), events
+    assert replanner.recent_s[0] >= 0.4  # the late one's time, measured: it chose the later knot
+    q_end = np.array(observer.states["a1"][-1][1])
+    assert np.max(np.abs(q_end - np.asarray(NEW_GOAL_A1))) <= 0.01  # the new goal
+
+
 def test_a_failed_re_solve_stops_every_arm_when_the_running_plan_is_unsafe(sim_cell, cross_and_plan):
     """The worker fails, and the update put an obstacle on the running plan's way after the
     splice: nothing may take over, so every arm stops."""

@@ -217,8 +217,17 @@ class Replanner:
             time.sleep(0.01)
         if not progress[0] or progress[3] is None or progress[1] != "plan":
             return ReplanOutcome("kept", f"no motion in progress ({progress[1] or 'idle'}): world updated")
-        return self._act(self.world_now(), progress, update.describe(),
-                         obstacles_only=not update.goals and not update.remove)
+        what, obstacles_only = update.describe(), not update.goals and not update.remove
+        outcome = self._act(self.world_now(), progress, what, obstacles_only)
+        if outcome.verdict == "late":
+            # Too late for the splice knot the expected time chose (the first re-solve of an
+            # execution has only a guess; a loaded machine): once more, from the knot the
+            # measured time gives, so that the update is not lost while the plan still runs.
+            progress = self.executor.progress()
+            if progress[0] and progress[3] is not None and progress[1] == "plan":
+                self._event("resolve", f"late: {outcome.detail}; once more from a later knot")
+                outcome = self._act(self.world_now(), progress, what, obstacles_only)
+        return outcome
 
     def _act(self, world: Problem, progress, what: str, obstacles_only: bool) -> ReplanOutcome:
         """Re-solve in ``world`` (as it is now; the tail keeps clear of the volumes its moving

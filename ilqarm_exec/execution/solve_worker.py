@@ -134,7 +134,11 @@ class SolveWorker:
         """``ReplanSession.replan(running, world, knot, options)`` in the worker. TimeoutError
         when no reply within ``timeout`` (the worker goes on; its late reply is dropped)."""
         self.wait_ready()
-        return self._call(("solve", running, world, knot, options, self.faults), timeout)
+        faults = dict(self.faults)
+        if "delay_once_s" in faults:  # (tests) a delay for the first solve only
+            faults["delay_s"] = self.faults.pop("delay_once_s")
+            del faults["delay_once_s"]
+        return self._call(("solve", running, world, knot, options, faults), timeout)
 
     def close(self) -> None:
         try:
