@@ -163,6 +163,25 @@ def test_ilqarm_run_replan_takes_updates_over_zenoh(tmp_path):
     assert os.path.exists(next(tmp_path.glob("*/run.mcap")))
 
 
+def _goal_update_while_moving(sim_cell, problem, plan, faults: dict, options: ReplanOptions):
+    """Execute ``plan`` on the simulated cell with a Replanner whose real worker has ``faults``;
+    a1's goal changed at 0.5 s. Returns (the update's outcome, the result, the observer, the
+    replanner)."""
+    worker = SolveWorker(faults=faults)
+    worker.wait_ready()
+    try:
+        observer = Observer()
+        executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
+        replanner = Replanner(executor, problem, problem.robot.limits, 500.0, options, worker=worker)
+        outcomes = []
+        result = execute_with(sim_cell[1], plan, [(0.5, lambda: outcomes.append(
+            replanner.submit({"goals": {"a1": NEW_GOAL_A1}})))], observer, executor=executor)
+    finally:
+        worker.close()
+    (outcome,) = outcomes
+    return outcome, result, observer, replanner
+
+
 @pytest.mark.parametrize("faults, verdict, says", [
     ({"delay_s": 6.0}, "kept", "timed out"),  # later than the plan: the running plan goes on
     ({"error": "injected"}, "kept", "injected"),  # the worker fails: the running plan goes on
@@ -172,20 +191,9 @@ def test_a_late_failed_or_invalid_re_solve_leaves_the_running_plan(sim_cell, cro
     """Faults injected into the real worker process: the motion goes on as planned, to the
     old goal, without a stop; the outcome says why nothing was spliced."""
     problem, plan = cross_and_plan
-    worker = SolveWorker(faults=faults)
-    worker.wait_ready()
-    try:
-        with_timeout = dataclasses.replace(ReplanOptions(), planner=dataclasses.replace(
-            ReplanOptions().planner, time_limit=0.5))  # the re-solve's reply timeout: 2 s
-        observer = Observer()
-        executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
-        replanner = Replanner(executor, problem, problem.robot.limits, 500.0, with_timeout, worker=worker)
-        outcomes = []
-        result = execute_with(sim_cell[1], plan, [(0.5, lambda: outcomes.append(
-            replanner.submit({"goals": {"a1": NEW_GOAL_A1}})))], observer, executor=executor)
-    finally:
-        worker.close()
-    (outcome,) = outcomes
+    with_timeout = dataclasses.replace(ReplanOptions(), planner=dataclasses.replace(
+        ReplanOptions().planner, time_limit=0.5))  # the re-solve's reply timeout: 2 s
+    outcome, result, observer, _ = _goal_update_while_moving(sim_cell, problem, plan, faults, with_timeout)
     assert outcome.verdict == verdict and says in outcome.detail, outcome
     assert result.succeeded and result.splices == 0, result.reason
     q_end = np.array(observer.states["a1"][-1][1])
@@ -197,18 +205,8 @@ def test_a_late_splice_is_solved_once_more_from_a_later_knot(sim_cell, cross_and
     that solve only): the running plan goes on, the update is solved once more from the knot
     the measured time gives, and that plan is spliced in: the arms reach the new goal."""
     problem, plan = cross_and_plan
-    worker = SolveWorker(faults={"delay_once_s": 0.4})
-    worker.wait_ready()
-    try:
-        observer = Observer()
-        executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
-        replanner = Replanner(executor, problem, problem.robot.limits, 500.0, ReplanOptions(), worker=worker)
-        outcomes = []
-        result = execute_with(sim_cell[1], plan, [(0.5, lambda: outcomes.append(
-            replanner.submit({"goals": {"a1": NEW_GOAL_A1}})))], observer, executor=executor)
-    finally:
-        worker.close()
-    (outcome,) = outcomes
+    outcome, result, observer, replanner = _goal_update_while_moving(
+        sim_cell, problem, plan, {"delay_once_s": 0.4}, ReplanOptions())
     assert outcome.verdict == "spliced", outcome
     assert result.succeeded and result.splices == 1, result.reason
     events = [e.detail for e in result.events if e.kind == "resolve"]
