@@ -105,6 +105,8 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator,
     before = path_length(motion[0])
     if not worth_shortening(motion[0], goal):
         return None
+    if longest is not None and path_length(shrunk(motion, goal, 0.0)[0]) > longest:
+        return None  # even on its chords (the narrowest shrink) the path is too long
     cell = validator.cell
     times = np.arange(motion[0].shape[0]) * validator.problem.dt
     clear_to = validator.clearance + KNOT_MARGIN

@@ -71,9 +71,9 @@ import numpy as np
 from .motion.checker import MotionChecker, Outcome, finish_plan
 from .motion.sampling import SampledPath, SamplingSettings, sample_path
 from .motion.timing import TimedPath, retime_smooth, retime_stop
-from .plan import Plan, path_length
+from .plan import Plan
 from .problem import Problem
-from .shorten import shorten, shrunk, worth_shortening
+from .shorten import shorten, worth_shortening
 from .solver import ILQGameSolver, IterationRecord, PlannerOptions, drift_correction
 
 ROUTES = ("ilq:straight", "ilq:retract", "ilq:rrt-warm", "rrt-smoothed", "rrt-polyline")
@@ -180,8 +180,6 @@ class StrategyPlanner:
                 # Nothing to shorten: the trajectory as it is, if it validates.
                 report = solver.validator.validate(q, qd, qdd)
                 return ((q, qd, qdd), report, {}) if report.valid else None
-            if early and not path_length(shrunk((q, qd, qdd), goal, 0.0)[0]) <= early_bound:
-                return None  # even on its chords this iterate's path is too long
             done = shorten((q, qd, qdd), goal, solver.validator,
                            **({"longest": early_bound, "fallbacks": False} if early else {}))
             if done is None:
@@ -200,7 +198,7 @@ class StrategyPlanner:
         solver.options = replace(self.options.game, max_iterations=iterations,
                                  time_limit=max(seconds, 0.0),
                                  initializations=(initial,) if named else (),
-                                 refine_step=None if solver.refine is None else self.options.shorten_step,
+                                 refine_step=self.options.shorten_step,  # (unused without refine)
                                  adaptive_step=self.options.adaptive_step)
         t0 = time.perf_counter()
         result = solver.solve(self.counter, initial=None if named else initial)

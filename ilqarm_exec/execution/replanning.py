@@ -97,6 +97,11 @@ class ReplanOutcome:
                 "iterations": self.iterations, "resolve": self.resolve}
 
 
+def _plan_moving(progress) -> bool:
+    """Whether the executor's ``progress()`` is a plan in motion (what a re-solve can splice into)."""
+    return bool(progress[0]) and progress[3] is not None and progress[1] == "plan"
+
+
 class Replanner:
     """World updates for one execution on ``executor`` (module doc)."""
 
@@ -163,7 +168,7 @@ class Replanner:
         with self._lock:
             self.checks += 1
             progress = self.executor.progress()
-            if not progress[0] or progress[3] is None or progress[1] != "plan":
+            if not _plan_moving(progress):
                 return None
             world = self.world_now()
             running, plan_time = progress[3], progress[2]
@@ -215,7 +220,7 @@ class Replanner:
         deadline = time.monotonic() + START_WAIT_S  # an update racing the motion's start waits for it
         while not (progress := self.executor.progress())[0] and time.monotonic() < deadline:
             time.sleep(0.01)
-        if not progress[0] or progress[3] is None or progress[1] != "plan":
+        if not _plan_moving(progress):
             return ReplanOutcome("kept", f"no motion in progress ({progress[1] or 'idle'}): world updated")
         what, obstacles_only = update.describe(), not update.goals and not update.remove
         outcome = self._act(self.world_now(), progress, what, obstacles_only)
@@ -224,7 +229,7 @@ class Replanner:
             # execution has only a guess; a loaded machine): once more, from the knot the
             # measured time gives, so that the update is not lost while the plan still runs.
             progress = self.executor.progress()
-            if progress[0] and progress[3] is not None and progress[1] == "plan":
+            if _plan_moving(progress):
                 self._event("resolve", f"late: {outcome.detail}; once more from a later knot")
                 outcome = self._act(self.world_now(), progress, what, obstacles_only)
         return outcome
