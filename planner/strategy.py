@@ -65,13 +65,14 @@ import itertools
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
 from .motion.checker import MotionChecker, Outcome, finish_plan
 from .motion.sampling import SampledPath, SamplingSettings, sample_path
 from .motion.timing import TimedPath, retime_smooth, retime_stop
-from .plan import Plan
+from .plan import Plan, path_length
 from .problem import Problem
 from .shorten import shorten, worth_shortening
 from .solver import ILQGameSolver, IterationRecord, PlannerOptions, drift_correction
@@ -145,8 +146,12 @@ class StrategyPlanner:
         self.stages: list[StageRecord] = []
         self._solvers: dict[int, ILQGameSolver] = {}
         self.solver = self._solver(problem.steps)
-        self.checker = MotionChecker(problem, self.solver.cell,
-                                     margin=problem.clearance + self.options.sampling.margin)
+
+    @cached_property
+    def checker(self) -> MotionChecker:
+        """The sampling stages' collision checker (built when one runs: most plans need none)."""
+        return MotionChecker(self.problem, self.solver.cell,
+                             margin=self.problem.clearance + self.options.sampling.margin)
 
     # -----------------------------------------------------------------------------------------
     def remaining(self) -> float:
@@ -174,14 +179,18 @@ class StrategyPlanner:
         early_bound = straight * (1.0 + self.options.shorten_step_excess)
 
         def refine(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, early: bool = False):
+            def as_is():  # the trajectory itself, if it validates
+                report = solver.validator.validate(q, qd, qdd)
+                return ((q, qd, qdd), report, {}) if report.valid else None
+
             # Early (the game not converged), only a path near its straight lines ends the game:
             # an iterate's detour may be wider than the converged one, more than a shrink undoes.
             if not worth_shortening(q, goal):
-                # Nothing to shorten: the trajectory as it is, if it validates.
-                report = solver.validator.validate(q, qd, qdd)
-                return ((q, qd, qdd), report, {}) if report.valid else None
+                return as_is()  # nothing to shorten
             done = shorten((q, qd, qdd), goal, solver.validator,
                            **({"longest": early_bound, "fallbacks": False} if early else {}))
+            if done is None and early and path_length(q) <= early_bound:
+                return as_is()  # no shrink the knots allow, but short enough as it is
             if done is None:
                 return None
             motion, report, record = done

@@ -257,3 +257,23 @@ def test_shrinks_longer_than_wanted_are_not_validated_and_fallbacks_are_optional
     assert shorten(motion, goal, validator) is None and len(calls) >= 2
     validator, calls = counting(refuse=True)
     assert shorten(motion, goal, validator, fallbacks=False) is None and len(calls) == 1
+
+
+def test_an_early_iterate_no_shrink_improves_is_taken_as_it_is_when_short_enough(detour, monkeypatch):
+    """Early, when no shrink passes the knots (``shorten`` finds none) the iterate itself ends
+    the game if it is within ``shorten_step_excess`` of the straight lines and validates; a
+    longer one is declined (the game iterates on)."""
+    import planner.strategy as strategy_module
+    from planner.plan import path_length
+    from planner.strategy import StrategyPlanner
+
+    problem, wide, short = detour
+    goal = _goal(problem)
+    straight = float(np.sum(np.linalg.norm(goal - short.q[0], axis=-1)))
+    assert path_length(short.q) <= 1.05 * straight < path_length(wide.q)
+    solver = StrategyPlanner(problem)._solver(problem.steps)
+    monkeypatch.setattr(strategy_module, "shorten", lambda *args, **kwargs: None)
+    motion, report, notes = solver.refine(short.q, short.qd, short.qdd, True)
+    assert report.valid and notes == {} and motion[0] is short.q
+    assert solver.refine(wide.q, wide.qd, wide.qdd, True) is None
+    assert solver.refine(short.q, short.qd, short.qdd, False) is None  # at convergence: shortened or nothing
