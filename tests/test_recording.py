@@ -144,11 +144,15 @@ def test_every_solver_iteration_is_in_the_rrd(plan_run):
     rows = rrd_rows(run / "run.rrd")
     n = len(records)
     expected = list(range(1, n + 1))
-    for entity in ("/plots/planner/total_cost", "/plots/planner/step_size",
-                   "/plots/planner/convergence", "/plots/planner/min_distance",
+    for entity in ("/plots/planner/step_size", "/plots/planner/convergence"):
+        assert sorted(rows[entity]["timelines"]["iteration"]) == expected, entity
+    # the plan itself after the last iterate (the strategy may shorten or replace it)
+    for entity in ("/plots/planner/total_cost", "/plots/planner/min_distance",
                    "/plots/planner/cost/a0", "/plots/planner/cost/a1",
                    "/plan/iterations/a0/flange_path", "/plan/iterations/a1/skeleton"):
-        assert sorted(rows[entity]["timelines"]["iteration"]) == expected, entity
+        assert sorted(rows[entity]["timelines"]["iteration"]) == expected + [n + 1], entity
+    strips = _flange_strips(run / "run.rrd", "a0")
+    np.testing.assert_array_equal(strips["iteration", n + 1], strips["final"])
     costs = rows["/plots/planner/cost/a1"]
     assert "Scalars:scalars" in costs["columns"]
     # the arms from the URDF (capsule visuals, frames prefixed per arm), the scene, the blueprint
@@ -156,6 +160,24 @@ def test_every_solver_iteration_is_in_the_rrd(plan_run):
         assert any(e.startswith(f"/{arm}/ur5e/visual_geometries/") for e in rows)
         assert len(rows[f"/{arm}/joint_transforms/elbow_joint"]["timelines"]["plan_time"]) == 51
     assert "/world/floor" in rows and "/tf_static" in rows
+
+
+def _flange_strips(rrd: Path, arm: str) -> dict:
+    """The logged flange paths of an arm: {("iteration", k): (K, 3), "final": (K, 3)}."""
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if chunk.entity_path not in (f"/plan/iterations/{arm}/flange_path", f"/plan/final/{arm}/flange_path"):
+            continue
+        batch = chunk.to_record_batch()
+        strips = batch.column("LineStrips3D:strips").to_pylist()
+        if chunk.is_static:
+            out["final"] = np.array(strips[-1][0])
+        else:
+            for k, strip in zip(batch.column("iteration").to_pylist(), strips):
+                out["iteration", k] = np.array(strip[0])
+    return out
 
 
 def test_planned_joint_states_are_the_plan(plan_run):

@@ -12,8 +12,9 @@ Entity layout (``/`` is the world, z up, metres):
   ``exec_time``.
 - ``/plan/iterations/<arm>/flange_path`` and ``/plan/iterations/<arm>/skeleton`` on
   ``iteration``: every solver iterate's flange path and the arm's link chain at every knot (so
-  the planned trajectory of each iteration is scrubbable); ``/plan/final/<arm>/flange_path``
-  (static): the final plan.
+  the planned trajectory of each iteration is scrubbable), and one step after the last the
+  plan's (the strategy shortens or replaces the game's last iterate; its costs and smallest
+  distance go on the plots there too); ``/plan/final/<arm>/flange_path`` (static): the plan.
 - ``/exec/<arm>/commanded_flange`` on ``exec_time``: where the command puts the flange (50 Hz).
 - ``/plots/planner/{cost/<arm>,total_cost,step_size,convergence,min_distance,collision_scale}``
   on ``iteration``; ``/plots/joints/<arm>/{planned,commanded,measured}`` (6 series, UR joint
@@ -27,6 +28,7 @@ time) on the iteration and execution data.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -166,6 +168,30 @@ class _Arms:
                             columns=cols, recording=self.rec)
 
 
+def _log_plan_as_last_iteration(rec, plan, step: int, frames: LinkFrames,
+                                colors: dict[str, tuple[int, int, int]]) -> None:
+    """The plan after the solver's last iterate on the ``iteration`` timeline (its paths,
+    costs and smallest distance): the strategy shortens (or replaces) the game's last iterate,
+    and scrubbing to the end should show what the arms will do."""
+    import rerun as rr
+
+    q = np.array(plan.q, float).reshape(plan.knots, plan.arms, plan.dof)
+    pts = frames.poses(q)[..., :3, 3]
+    rec.set_time("iteration", sequence=step)
+    for a, arm in enumerate(plan.arm_names):
+        col = colors[arm]
+        rec.log(f"plan/iterations/{arm}/flange_path", rr.LineStrips3D([pts[:, a, -1]], radii=0.004, colors=[col]))
+        rec.log(f"plan/iterations/{arm}/skeleton",
+                rr.LineStrips3D(list(pts[:, a]), radii=0.002, colors=[(col[0], col[1], col[2], 90)]))
+    if len(plan.costs) == len(plan.arm_names):
+        for a, arm in enumerate(plan.arm_names):
+            rec.log(f"plots/planner/cost/{arm}", rr.Scalars(float(plan.costs[a])))
+        rec.log("plots/planner/total_cost", rr.Scalars(float(np.sum(plan.costs))))
+    validation = json.loads(plan.validation_json) if plan.validation_json else {}
+    if validation.get("min_distance") is not None:
+        rec.log("plots/planner/min_distance", rr.Scalars(float(validation["min_distance"])))
+
+
 def log_run(rec, data: RunData) -> dict[str, Any]:
     """Log everything of a decoded run to the RecordingStream ``rec``; returns what was logged."""
     import rerun as rr
@@ -235,6 +261,8 @@ def log_run(rec, data: RunData) -> dict[str, Any]:
                     rec.log(f"plan/iterations/{arm}/skeleton",
                             rr.LineStrips3D(list(pts[:, a]), radii=0.002,
                                             colors=[(col[0], col[1], col[2], 90)]))
+            if plan is not None and tuple(plan.arm_names) == tuple(arm_names):
+                _log_plan_as_last_iteration(rec, plan, int(seq[-1]) + 1, frames, colors)
             rec.reset_time()
             if arms is not None:  # the arms at the start on the iteration timeline
                 q0 = np.array(iterations[0][1].q, float).reshape(
