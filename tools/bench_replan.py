@@ -3,8 +3,11 @@
 For each instance of a scenario: plan it (the strategy), pick a splice knot at random, change
 the world (``goal``: one arm's goal moved by up to ``--goal-step`` rad per joint; ``obstacle``: a
 sphere placed on the running plan's remaining path, at a link of one arm some knots after the
-splice), then solve the tail problem warm (``planner.replan.replan``) and cold (the same tail
-problem from the solver's default initializations), interleaved, ``--repeat`` times each,
+splice; ``moved``: a sphere the running plan already avoids -- an ``obstacle`` update re-solved
+and spliced in first -- moved 1-3 cm, as a sphere at 0.1-0.3 m/s published at 10 Hz is from
+one update to the next, the splice one update later), then solve the tail problem warm
+(``planner.replan.replan``) and cold (the same tail problem from the solver's default
+initializations), interleaved, ``--repeat`` times each,
 keeping each one's fastest time; and warm in a ``ReplanSession`` that has the running world's
 collision models (as the solve worker has them: the update's world differs from it in goals
 or obstacles). Prints per update kind: solved, median times, median of the
@@ -34,7 +37,8 @@ from planner.scenarios import generate_instance  # noqa: E402
 from planner.strategy import StrategyOptions  # noqa: E402
 from planner.strategy import plan as strategy_plan  # noqa: E402
 
-KINDS = ("goal", "obstacle")
+KINDS = ("goal", "obstacle", "moved")
+UPDATE_PERIOD_S = 0.1  # "moved": the time between two updates of a moving sphere (10 Hz)
 
 
 def changed_world(kind: str, problem: Problem, running, knot: int, rng: np.random.Generator,
@@ -61,6 +65,38 @@ def changed_world(kind: str, problem: Problem, running, knot: int, rng: np.rando
     return dataclasses.replace(problem, obstacles=problem.obstacles + (sphere,))
 
 
+def moved_update(problem: Problem, running, rng: np.random.Generator, options: ReplanOptions,
+                 goal_step: float):
+    """A sphere the arms already avoid, moved: the ``obstacle`` update re-solved and spliced
+    in first (the running plan now passes it; the executor's check must take that splice),
+    then the sphere where it is ``UPDATE_PERIOD_S`` later at 0.1-0.3 m/s in a random
+    direction, the next splice one update later. Returns
+    (running plan, its world, the moved world, splice knot) or None (not usable)."""
+    knot = int(rng.integers(2, max(3, running.steps - 8)))
+    first_world = changed_world("obstacle", problem, running, knot, rng, goal_step)
+    if first_world is None:
+        return None
+    try:
+        first = replan(running, first_world, knot, options)
+    except ProblemError:
+        return None
+    if not first.success:
+        return None
+    try:
+        PlanInterpolator(first.plan)  # the executor would have spliced it in
+    except Exception:  # noqa: BLE001 - rejected (e.g. the jerk limit): it would not be running
+        return None
+    sphere = first_world.obstacles[-1]
+    direction = rng.normal(size=3)
+    step = direction / np.linalg.norm(direction) * rng.uniform(0.1, 0.3) * UPDATE_PERIOD_S
+    moved = dataclasses.replace(first_world, obstacles=first_world.obstacles[:-1] + (
+        dataclasses.replace(sphere, center=sphere.center + step),))
+    later = knot + max(1, round(UPDATE_PERIOD_S / problem.dt))
+    if later > first.plan.steps - 2:
+        return None
+    return first.plan, first_world, moved, later
+
+
 def kept_models_solve(running, problem: Problem, world: Problem, knot: int, options: ReplanOptions) -> float:
     """The warm re-solve's time in a session that knows the running world (what the solve
     worker has when the update comes: ``SolveWorker.prepare`` built its models)."""
@@ -75,7 +111,10 @@ def stream_matches(running, spliced, knot: int) -> tuple[bool, bool]:
         new = PlanInterpolator(spliced)
     except Exception:  # noqa: BLE001 - a rejected plan is a result here
         return False, False
-    old = PlanInterpolator(running)
+    try:
+        old = PlanInterpolator(running)
+    except Exception:  # noqa: BLE001 - a running plan over the jerk limit: nothing to compare with
+        return True, False
     t_end = (knot - 1) * running.dt
     times = np.arange(0.0, t_end + 1e-9, old.period)
     same = all(np.allclose(np.concatenate(old.sample(t)), np.concatenate(new.sample(t)), atol=1e-12)
@@ -110,27 +149,34 @@ def main(argv=None) -> int:
                     running_ok = False
             rng = np.random.default_rng([args.seed, index, 16])
             for kind in kinds:
+                base, base_world = running, problem  # the plan running when the update comes
                 for _ in range(20):  # draws until the update is usable
-                    knot = int(rng.integers(2, max(3, running.steps - 5)))
-                    world = changed_world(kind, problem, running, knot, rng, args.goal_step)
-                    if world is None:
-                        continue
+                    if kind == "moved":
+                        drawn = moved_update(problem, running, rng, options, args.goal_step)
+                        if drawn is None:
+                            continue
+                        base, base_world, world, knot = drawn
+                    else:
+                        knot = int(rng.integers(2, max(3, running.steps - 5)))
+                        world = changed_world(kind, problem, running, knot, rng, args.goal_step)
+                        if world is None:
+                            continue
                     try:
-                        warm = replan(running, world, knot, options)
+                        warm = replan(base, world, knot, options)
                     except ProblemError:
                         continue  # the new goal / obstacle touches: not an update to plan for
                     break
                 else:
                     continue
-                cold = replan(running, world, knot, options, warm=False)
+                cold = replan(base, world, knot, options, warm=False)
                 tw, tc, tk = [warm.solve_time_s], [cold.solve_time_s], []
                 for rep in range(args.repeat):
                     if rep:
-                        tw.append(replan(running, world, knot, options).solve_time_s)
-                        tc.append(replan(running, world, knot, options, warm=False).solve_time_s)
-                    tk.append(kept_models_solve(running, problem, world, knot, options))
+                        tw.append(replan(base, world, knot, options).solve_time_s)
+                        tc.append(replan(base, world, knot, options, warm=False).solve_time_s)
+                    tk.append(kept_models_solve(base, base_world, world, knot, options))
                 checked, same = (True, True) if args.no_stream_check else stream_matches(
-                    running, warm.plan, knot) if warm.success else (False, False)
+                    base, warm.plan, knot) if warm.success else (False, False)
                 rows[kind].append(dict(index=index, running_checked=running_ok, knot=knot,
                                        warm_ok=warm.success, cold_ok=cold.success,
                                        warm_s=min(tw), cold_s=min(tc), kept_s=min(tk), warm_it=warm.iterations,
