@@ -31,8 +31,9 @@ than they need to be (its control cost hardly sees a broad one); a re-solve from
 start is not shortened (the map would change the start velocity), nor is a sampling path
 itself (stage 3: already shortcut). The game need not converge first (``shorten_step``): the
 first knot-feasible iterate whose step is below 1 rad is shortened and validated, and the game
-ends there if that plan is within ``shorten_step_excess`` (5 %) of the straight lines; else it
-iterates on to convergence as before. Most games find a collision-free shape in two or three
+ends there if that plan is within ``shorten_step_excess`` (5 %) of the straight lines (an
+iterate within them that no shrink improves, if it validates as it is); else it iterates on
+to convergence as before. Most games find a collision-free shape in two or three
 iterations and spend the rest narrowing the detour, which the shortening does in one pass
 (BENCHMARKS.md, "Planning time: shortening before convergence").
 
