@@ -168,6 +168,21 @@ class _Arms:
                             columns=cols, recording=self.rec)
 
 
+def _log_iterate_paths(rec, msg, arm_names: Sequence[str], frames: LinkFrames,
+                       colors: dict[str, tuple[int, int, int]]) -> None:
+    """A solver iterate's or a plan's (``msg``: q, knots, arms, dof) flange path and link chain
+    per arm under ``/plan/iterations``, at the recording's current time."""
+    import rerun as rr
+
+    q = np.array(msg.q, float).reshape(msg.knots, msg.arms, msg.dof)
+    pts = frames.poses(q)[..., :3, 3]  # (K, N, L, 3)
+    for a, arm in enumerate(arm_names):
+        col = colors[arm]
+        rec.log(f"plan/iterations/{arm}/flange_path", rr.LineStrips3D([pts[:, a, -1]], radii=0.004, colors=[col]))
+        rec.log(f"plan/iterations/{arm}/skeleton",
+                rr.LineStrips3D(list(pts[:, a]), radii=0.002, colors=[(col[0], col[1], col[2], 90)]))
+
+
 def _log_plan_as_last_iteration(rec, plan, step: int, frames: LinkFrames,
                                 colors: dict[str, tuple[int, int, int]]) -> None:
     """The plan after the solver's last iterate on the ``iteration`` timeline (its paths,
@@ -175,14 +190,8 @@ def _log_plan_as_last_iteration(rec, plan, step: int, frames: LinkFrames,
     and scrubbing to the end should show what the arms will do."""
     import rerun as rr
 
-    q = np.array(plan.q, float).reshape(plan.knots, plan.arms, plan.dof)
-    pts = frames.poses(q)[..., :3, 3]
     rec.set_time("iteration", sequence=step)
-    for a, arm in enumerate(plan.arm_names):
-        col = colors[arm]
-        rec.log(f"plan/iterations/{arm}/flange_path", rr.LineStrips3D([pts[:, a, -1]], radii=0.004, colors=[col]))
-        rec.log(f"plan/iterations/{arm}/skeleton",
-                rr.LineStrips3D(list(pts[:, a]), radii=0.002, colors=[(col[0], col[1], col[2], 90)]))
+    _log_iterate_paths(rec, plan, plan.arm_names, frames, colors)
     if len(plan.costs) == len(plan.arm_names):
         for a, arm in enumerate(plan.arm_names):
             rec.log(f"plots/planner/cost/{arm}", rr.Scalars(float(plan.costs[a])))
@@ -249,18 +258,9 @@ def log_run(rec, data: RunData) -> dict[str, Any]:
                             recording=rec)
         if frames is not None and tuple(names) == tuple(arm_names):
             for lt, m in iterations:
-                q = np.array(m.q, float).reshape(m.knots, m.arms, m.dof)
-                poses = frames.poses(q)  # (K, N, L, 4, 4)
-                pts = poses[..., :3, 3]  # (K, N, L, 3)
                 rec.set_time("iteration", sequence=int(m.iteration))
                 rec.set_time("wall_time", timestamp=lt * 1e-9)
-                for a, arm in enumerate(arm_names):
-                    col = colors[arm]
-                    rec.log(f"plan/iterations/{arm}/flange_path",
-                            rr.LineStrips3D([pts[:, a, -1]], radii=0.004, colors=[col]))
-                    rec.log(f"plan/iterations/{arm}/skeleton",
-                            rr.LineStrips3D(list(pts[:, a]), radii=0.002,
-                                            colors=[(col[0], col[1], col[2], 90)]))
+                _log_iterate_paths(rec, m, arm_names, frames, colors)
             if plan is not None and tuple(plan.arm_names) == tuple(arm_names):
                 _log_plan_as_last_iteration(rec, plan, int(seq[-1]) + 1, frames, colors)
             rec.reset_time()
