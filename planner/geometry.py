@@ -3,7 +3,7 @@
 Capsule-capsule distance = segment-segment distance minus both radii (Ericson, Real-Time
 Collision Detection, 5.1.9), compiled with numba: the scalar functions are called from the
 collision kernels and, through the batched numpy-facing wrappers, from everything else. From
-Python one coal call costs ~1.4 us; this costs ~0.03 us per pair. tests/test_geometry.py checks
+Python one coal call costs ~1.4 us; this costs ~0.01 us per pair inside a kernel. tests/test_geometry.py checks
 it against coal.
 """
 
@@ -20,17 +20,22 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", a, b)
 
 
-@kernel(fastmath=True)
-def segment_closest(p1, q1, p2, q2, c1, c2) -> None:
-    """Closest points c1 on [p1, q1] and c2 on [p2, q2] (3-vectors, written into c1, c2)."""
-    a = e = b = c = f = 0.0
-    for i in range(3):
-        d1, d2, r = q1[i] - p1[i], q2[i] - p2[i], p1[i] - p2[i]
-        a += d1 * d1
-        e += d2 * d2
-        b += d1 * d2
-        c += d1 * r
-        f += d2 * r
+@kernel(fastmath=True, inline="always")
+def _segment_params(p1x, p1y, p1z, q1x, q1y, q1z, p2x, p2y, p2z, q2x, q2y, q2z
+                    ) -> tuple[float, float]:
+    """Parameters (s, t) in [0, 1] of the closest points p1 + s (q1 - p1) and p2 + t (q2 - p2).
+
+    Scalars in, scalars out, inlined: numba compiles 3-vector views and non-inlined calls
+    that carry arrays into reference counting that costs ~10x the arithmetic (measured: 150
+    and 80 against 8 ns per capsule pair)."""
+    d1x, d1y, d1z = q1x - p1x, q1y - p1y, q1z - p1z
+    d2x, d2y, d2z = q2x - p2x, q2y - p2y, q2z - p2z
+    rx, ry, rz = p1x - p2x, p1y - p2y, p1z - p2z
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    b = d1x * d2x + d1y * d2y + d1z * d2z
+    c = d1x * rx + d1y * ry + d1z * rz
+    f = d2x * rx + d2y * ry + d2z * rz
     a_safe, e_safe = max(a, _EPS), max(e, _EPS)
     denom = a * e - b * b
     s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > _EPS * max(a * e, _EPS) else 0.0
@@ -41,46 +46,61 @@ def segment_closest(p1, q1, p2, q2, c1, c2) -> None:
         s, t = min(max((b - c) / a_safe, 0.0), 1.0), 1.0
     if e <= _EPS:  # second segment degenerate (a point, e.g. a sphere's centre)
         s, t = min(max(-c / a_safe, 0.0), 1.0), 0.0
-    for i in range(3):
-        c1[i] = p1[i] + (q1[i] - p1[i]) * s
-        c2[i] = p2[i] + (q2[i] - p2[i]) * t
+    return s, t
 
 
-@kernel(fastmath=True)
-def capsule_distance(p1, q1, r1: float, p2, q2, r2: float, c1, c2, normal) -> float:
-    """Signed distance of two capsules; witness points on both axes into c1, c2 and the unit
-    normal from capsule 1 to capsule 2 into ``normal``."""
-    segment_closest(p1, q1, p2, q2, c1, c2)
-    dist2 = 0.0
+@kernel(fastmath=True, inline="always")
+def segment_closest(p1, q1, i1: int, p2, q2, i2: int, c1, c2, out: int) -> None:
+    """Closest points on segment [p1[i1], q1[i1]] and segment [p2[i2], q2[i2]] (rows of (X, 3)
+    arrays) into rows ``out`` of c1 and c2."""
+    s, t = _segment_params(p1[i1, 0], p1[i1, 1], p1[i1, 2], q1[i1, 0], q1[i1, 1], q1[i1, 2],
+                           p2[i2, 0], p2[i2, 1], p2[i2, 2], q2[i2, 0], q2[i2, 1], q2[i2, 2])
     for i in range(3):
-        normal[i] = c2[i] - c1[i]
-        dist2 += normal[i] * normal[i]
-    dist = np.sqrt(dist2)
+        c1[out, i] = p1[i1, i] + (q1[i1, i] - p1[i1, i]) * s
+        c2[out, i] = p2[i2, i] + (q2[i2, i] - p2[i2, i]) * t
+
+
+@kernel(fastmath=True, inline="always")
+def capsule_distance(p1, q1, i1: int, r1: float, p2, q2, i2: int, r2: float, c1, c2, normal,
+                     out: int) -> float:
+    """Signed distance of the capsule with axis row i1 of (p1, q1) and radius r1 and the one
+    with axis row i2 of (p2, q2) and radius r2; witness points on both axes into rows ``out``
+    of c1, c2 and the unit normal from capsule 1 to capsule 2 into row ``out`` of ``normal``."""
+    s, t = _segment_params(p1[i1, 0], p1[i1, 1], p1[i1, 2], q1[i1, 0], q1[i1, 1], q1[i1, 2],
+                           p2[i2, 0], p2[i2, 1], p2[i2, 2], q2[i2, 0], q2[i2, 1], q2[i2, 2])
+    ax = p1[i1, 0] + (q1[i1, 0] - p1[i1, 0]) * s
+    ay = p1[i1, 1] + (q1[i1, 1] - p1[i1, 1]) * s
+    az = p1[i1, 2] + (q1[i1, 2] - p1[i1, 2]) * s
+    bx = p2[i2, 0] + (q2[i2, 0] - p2[i2, 0]) * t
+    by = p2[i2, 1] + (q2[i2, 1] - p2[i2, 1]) * t
+    bz = p2[i2, 2] + (q2[i2, 2] - p2[i2, 2]) * t
+    c1[out, 0], c1[out, 1], c1[out, 2] = ax, ay, az
+    c2[out, 0], c2[out, 1], c2[out, 2] = bx, by, bz
+    nx, ny, nz = bx - ax, by - ay, bz - az
+    dist = np.sqrt(nx * nx + ny * ny + nz * nz)
     if dist > 1e-9:
-        for i in range(3):
-            normal[i] /= dist
+        norm = dist
     else:  # the axes intersect: separate along their common perpendicular
-        ux, uy, uz = q1[0] - p1[0], q1[1] - p1[1], q1[2] - p1[2]
-        vx, vy, vz = q2[0] - p2[0], q2[1] - p2[1], q2[2] - p2[2]
+        ux, uy, uz = q1[i1, 0] - p1[i1, 0], q1[i1, 1] - p1[i1, 1], q1[i1, 2] - p1[i1, 2]
+        vx, vy, vz = q2[i2, 0] - p2[i2, 0], q2[i2, 1] - p2[i2, 1], q2[i2, 2] - p2[i2, 2]
         nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
         norm = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if norm > 1e-9:
-            normal[0], normal[1], normal[2] = nx / norm, ny / norm, nz / norm
-        else:
-            normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
+        if norm <= 1e-9:
+            nx, ny, nz, norm = 0.0, 0.0, 1.0, 1.0
+    normal[out, 0], normal[out, 1], normal[out, 2] = nx / norm, ny / norm, nz / norm
     return dist - r1 - r2
 
 
 @kernel("(f8[:, ::1], f8[:, ::1], f8[::1]) * 2 + (f8[::1], f8[:, ::1], f8[:, ::1], f8[:, ::1])")
 def _capsule_capsule_batch(p1, q1, r1, p2, q2, r2, d, c1, c2, normal) -> None:
     for k in range(d.shape[0]):
-        d[k] = capsule_distance(p1[k], q1[k], r1[k], p2[k], q2[k], r2[k], c1[k], c2[k], normal[k])
+        d[k] = capsule_distance(p1, q1, k, r1[k], p2, q2, k, r2[k], c1, c2, normal, k)
 
 
 @kernel("(f8[:, ::1],) * 6")
 def _closest_batch(p1, q1, p2, q2, c1, c2) -> None:
     for k in range(c1.shape[0]):
-        segment_closest(p1[k], q1[k], p2[k], q2[k], c1[k], c2[k])
+        segment_closest(p1, q1, k, p2, q2, k, c1, c2, k)
 
 
 def _kernel_input(a, shape: tuple) -> np.ndarray:
@@ -159,6 +179,7 @@ def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, s
         if cap_link[e] >= 0:
             count[cap_link[e]] += 1.0
     group_gap = np.empty(G)
+    f0, f1 = w0.reshape(M * E, 3), w1.reshape(M * E, 3)  # capsule rows for capsule_distance
     n = 0
     for m in range(M):
         centre[:] = 0.0
@@ -203,11 +224,11 @@ def capsule_pairs(w0, w1, mid, bound, rad, s0, s1, smid, sbound, srad, ia, ib, s
                 d[m, k] = gap
                 continue
             if b < E:
-                dist = capsule_distance(w0[m, a], w1[m, a], rad[a], w0[m, b], w1[m, b], rad[b],
-                                        pa[n], pb[n], normal[n])
+                dist = capsule_distance(f0, f1, m * E + a, rad[a], f0, f1, m * E + b, rad[b],
+                                        pa, pb, normal, n)
             else:
-                dist = capsule_distance(w0[m, a], w1[m, a], rad[a], s0[j], s1[j], srad[j],
-                                        pa[n], pb[n], normal[n])
+                dist = capsule_distance(f0, f1, m * E + a, rad[a], s0, s1, j, srad[j],
+                                        pa, pb, normal, n)
             d[m, k] = dist
             if dist < threshold:
                 act_m[n], act_k[n] = m, k

@@ -162,14 +162,15 @@ def _riccati_step(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray, r: np.
                 qc = DOF * 2 * k + a
                 for b in range(n):
                     Zi[qc + DOF, b] += dt * Zi[qc, b]
-        # upper triangle: + Q + P'W - GA'P
+        # + Q + P'W - GA'P, every entry: full rows vectorize, so the symmetric matrix costs
+        # less whole than as a triangle and its mirror (measured: 12.8 -> 8.8 us per two-arm step)
         for a in range(n):
-            for b in range(a, n):
+            for b in range(n):
                 Zi[a, b] += Q[i, a, b]
         for c in range(nm):
             for a in range(n):
                 pa, ga = sol[c, a], GA[i, c, a]
-                for b in range(a, n):
+                for b in range(n):
                     Zi[a, b] += pa * W[c, b] - ga * sol[c, b]
         # control cost terms: sum_j P_j'R_ij P_j and P_j'(R_ij alpha_j - r_ij)
         for j in range(N):
@@ -186,12 +187,9 @@ def _riccati_step(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray, r: np.
             for k in range(DOF):
                 for a in range(n):
                     pa = sol[c0 + k, a]
-                    for b in range(a, n):
+                    for b in range(n):
                         Zi[a, b] += pa * RPa[k, b]
                     zeta[i, a] += pa * RPa[k, n]
-        for a in range(n):
-            for b in range(a):
-                Zi[a, b] = Zi[b, a]
     return True
 
 
@@ -257,6 +255,11 @@ def double_integrator_riccati(dt: float, Q: np.ndarray, l: np.ndarray, R: np.nda
                 if group[a] == lead:
                     members[k] = a
                     k += 1
+            if k == N:  # one game of every arm: no gathering
+                if not _riccati_step(dt, Q[t], l[t], R[t], r[t], cross, Z, zeta, P_out[t], a_out[t],
+                                     work):
+                    return False
+                continue
             nc, mc = 2 * DOF * k, DOF * k
             for x in range(nc):
                 sidx[x] = 2 * DOF * members[x // (2 * DOF)] + x % (2 * DOF)
