@@ -179,6 +179,22 @@ def splice(running: Plan, tail: Plan, knot: int) -> Plan:
                 validation=validation, goal=tail.goal)
 
 
+def standing_plan(running: Plan, q: np.ndarray, steps: int) -> Plan:
+    """The arms standing still at ``q`` (N, 6) for ``steps`` steps, as a plan of ``running``'s
+    arms, dt and goals: what a re-solve from a standstill splices into (arms held off the knots
+    of their plan, at rest: the tail then starts there, and the spliced plan stands still up to
+    the segment before its splice knot)."""
+    q = np.asarray(q, dtype=float)
+    if q.shape != running.q.shape[1:]:
+        raise ValueError(f"standing positions {q.shape} are not the running plan's {running.q.shape[1:]}")
+    if steps < 1:
+        raise ValueError(f"a standing plan needs at least one step, got {steps}")
+    return Plan(problem=running.problem, dt=running.dt, arm_names=running.arm_names,
+                q=np.repeat(q[None], steps + 1, axis=0), qd=np.zeros((steps + 1,) + q.shape),
+                qdd=np.zeros((steps,) + q.shape), success=True, iterations=0, planning_time_s=0.0,
+                route="standstill", converged=True, message="standing still", goal=running.goal)
+
+
 class ReplanSession:
     """What the re-solves of one execution share (where they run: the solve worker): the
     collision models of its worlds (``planner.cell_models``: a goal change, or a moving sphere

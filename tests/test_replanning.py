@@ -253,3 +253,42 @@ def test_a_hold_pauses_every_arm_on_the_plan_and_a_release_resumes(sim_cell, cro
     # standing still in the middle of the hold
     q_mid = [q for t, _, q in observer.commands if hold_t + 4e8 < t < release_t - 1e8]
     assert q_mid and np.max(np.abs(np.diff(np.array(q_mid), axis=0))) < 1e-6
+
+
+def test_held_arms_move_off_from_their_standstill_on_a_fresh_plan(sim_cell, cross_and_plan, worker):
+    """Held at a standstill off the plan's knots (what the replanner does for a moving obstacle
+    in the way), the arms need not wait for their old way to clear: the game solved from where
+    they stand, at rest, is taken in place of the hold, without a jump, and they reach the
+    goals. Offered while they still move, such a motion is refused."""
+    problem, plan = cross_and_plan
+    observer = Observer()
+    executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
+    replanner = Replanner(executor, problem, problem.robot.limits, 500.0, worker=worker)
+    outcomes = []
+    result = execute_with(sim_cell[1], plan, [
+        (0.8, lambda: outcomes.append(replanner.from_standstill("test: not held"))),
+        (1.5, lambda: executor.hold("test: obstacle ahead")),
+        (2.3, lambda: outcomes.append(replanner.from_standstill("test: the way ahead is blocked")))],
+        observer, executor=executor)
+    assert outcomes[0] is None  # moving: no standstill to start from
+    outcome = outcomes[1]
+    assert outcome is not None and outcome.verdict == "spliced", outcome
+    assert "from the standstill" in outcome.detail
+    assert result.succeeded, result.reason
+    assert result.splices == 1 and result.splices_refused == 0
+    kinds = [e.kind for e in result.events]
+    assert kinds.index("hold") < kinds.index("splice") < kinds.index("release") < kinds.index("finish")
+    assert "abort" not in kinds and "cancel" not in kinds
+    splice_t = next(e.t_ns for e in result.events if e.kind == "splice")
+    # standing before, moving within half a second after: no jump anywhere in the commands
+    t = np.array([c[0] for c in observer.commands])
+    q = np.array([c[2] for c in observer.commands])
+    standing = q[(t > splice_t - 4e8) & (t < splice_t)]
+    assert len(standing) and np.max(np.abs(standing - standing[0])) < 1e-9
+    after = q[(t > splice_t) & (t < splice_t + 5e8)]
+    assert np.max(np.abs(after - standing[0])) > 1e-3
+    step = np.max(np.abs(np.diff(q, axis=0)), axis=(1, 2))
+    v_max = float(np.max(problem.robot.limits.velocity))
+    assert np.max(step) <= v_max * 2 * 0.002  # at most two ticks at the velocity limit
+    for i, arm in enumerate(plan.arm_names):
+        assert np.max(np.abs(np.array(observer.states[arm][-1][1]) - problem.arms[i].goal)) <= 0.01

@@ -178,6 +178,7 @@ class Executor:
         self._streamed: tuple | None = None  # (plan, interpolator, table) streaming now, one tuple
         self._result: ExecutionResult | None = None  # of the execution streaming now
         self._hold_reason = ""  # non-empty: the plan clock is held at a standstill
+        self._standstill: tuple[float, np.ndarray] | None = None  # held at rate 0: (plan time, q)
 
     def hold(self, reason: str) -> None:
         """Hold every arm on the plan (from any thread): the plan clock ramps to 0, as for a
@@ -187,6 +188,11 @@ class Executor:
 
     def release(self) -> None:
         self._hold_reason = ""
+
+    def standstill(self) -> tuple[float, np.ndarray] | None:
+        """(plan time s, commanded positions (N, 6)) while a hold has brought the plan clock to
+        rate 0 in the plan phase (every arm at rest there), else None; from any thread."""
+        return self._standstill
 
     def record_event(self, kind: str, detail: str = "", arm: str = "") -> None:
         """An event from another thread (a world update, a re-solve): into the running
@@ -317,11 +323,11 @@ class Executor:
         gc.disable()
         self.link.loop_thread = threading.get_ident()
         self._offer, self._result, self._streamed = None, result, (plan, interp, table)
-        self._hold_reason = ""
+        self._hold_reason, self._standstill = "", None
         try:
             return self._loop(plan, interp, table, goal_q, result)
         finally:
-            self._progress = (False, "", self._progress[2])
+            self._progress, self._standstill = (False, "", self._progress[2]), None
             self._result, self._streamed = None, None
             offer, self._offer = self._offer, None
             if offer is not None:
@@ -346,6 +352,8 @@ class Executor:
             verdict = f"too late: the stream is in its {phase} phase"
         elif offer.plan.arm_names != self.link.arm_names:
             verdict = "not a plan of this cell's arms"
+        elif offer.restart_s is not None:
+            return self._take_restart(offer, stream, result)
         elif next_s > offer.swap_before_s:
             verdict = (f"too late: plan time {stream.plan_time_s:.3f} s, the splice at knot "
                        f"{offer.knot} needed it before {offer.swap_before_s:.3f} s")
@@ -355,6 +363,33 @@ class Executor:
             result.splices += 1
             self._event(result, "splice", f"at knot {offer.knot} ({offer.knot * offer.plan.dt:.2f} s), plan "
                                           f"time {stream.plan_time_s:.3f} s; {offer.detail}".rstrip("; "))
+            offer.settle("spliced")
+            return "spliced"
+        result.splices_refused += 1
+        self._event(result, "splice_refused", f"{verdict}; {offer.detail}".rstrip("; "))
+        offer.settle(verdict)
+        return verdict
+
+    def _take_restart(self, offer: PreparedSplice, stream: PlanClockStream, result: ExecutionResult) -> str:
+        """A motion from the standstill (``PreparedSplice.restart_s``): taken only while held at
+        rate 0 with the arms commanded where the offer's table stands at ``restart_s``; the
+        stream goes on from there on the new table and the hold ends."""
+        standstill = self._standstill
+        start_q = offer.table.planned(offer.restart_s / offer.table.period)
+        if standstill is None or not self._hold_reason:
+            verdict = "not at a standstill: the plan clock is not held at rate 0"
+        elif float(np.max(np.abs(start_q[:, 1]))) > 1e-9:
+            verdict = "the motion does not stand still where it would start"
+        elif (gap := float(np.max(np.abs(start_q[:, 0] - standstill[1])))) > 1e-9:
+            verdict = f"the motion starts {gap:.2e} rad from where the arms stand"
+        else:
+            stream.table, stream.last = offer.table, len(offer.table) - 1
+            stream.u = offer.restart_s / offer.table.period
+            self._streamed = (offer.plan, offer.interp, offer.table)
+            self._hold_reason, self._standstill = "", None
+            result.splices += 1
+            self._event(result, "splice", f"from the standstill at plan time {standstill[0]:.3f} s, "
+                                          f"the new plan from {offer.restart_s:.3f} s; {offer.detail}".rstrip("; "))
             offer.settle("spliced")
             return "spliced"
         result.splices_refused += 1
@@ -488,6 +523,10 @@ class Executor:
                     self._event(result, "hold" if hold else "release", hold or f"released ({held})")
                     held = hold
                 stream.advance(0.0 if hold else slowest)
+                st = clock.state
+                self._standstill = ((stream.plan_time_s, np.array(cmd[0], float))
+                                    if hold and phase == "plan" and st.rate == 0.0 and st.rate_dot == 0.0
+                                    and st.rate_ddot == 0.0 else None)
                 for kind, detail, arm in clock_watch.changes(slowest, scalings):
                     self._event(result, kind, detail, arm)
                 clock_watch.tick(clock.state.rate, period)

@@ -16,7 +16,10 @@ a test). ``submit(update)``:
 4. checks what the arms will still do before that knot (``planner.replan.ahead_report``, moving
    obstacles followed moment by moment): not clear -> every arm holds on its path (a moving
    obstacle: ``Executor.hold``, the plan clock paused, released when the way is clear) or, when
-   even the braking distance is not clear, stops (``Executor.cancel``);
+   even the braking distance is not clear, stops (``Executor.cancel``). Held arms stand off
+   their plan's knots, where no splice can start: each check then solves the game from where
+   they stand, at rest (``planner.replan.standing_plan``, ``from_standstill``), and the
+   executor takes that motion in place of the hold (``PreparedSplice.restart_s``);
 5. re-solves in a worker process (``solve_worker.SolveWorker``: the planner's numba kernels
    hold the GIL for milliseconds at a time, which would delay the 500 Hz loop in this
    process), warm-started from the running plan;
@@ -52,7 +55,7 @@ from planner.cell_models import CellModels
 from planner.fields import ProblemError
 from planner.plan import Plan
 from planner.problem import Problem
-from planner.replan import ReplanOptions, ahead_report, earliest_splice_knot
+from planner.replan import ReplanOptions, ahead_report, earliest_splice_knot, standing_plan
 from planner.states import GOAL_DWELL_S
 from planner.updates import WorldUpdate, advanced, apply_update, parse_update, swept
 
@@ -74,6 +77,7 @@ WINDOW_MARGIN = 0.04
 ONLINE_PERIOD_S = 0.1  # s between two online checks (10 Hz)
 HOLD_KNOTS = 3  # the plan the arms still cover while a hold ramps the clock down (0.3 s at dt 0.1)
 MAX_HOLD_S = 30.0  # s: a hold longer than this becomes the synchronized stop
+STANDSTILL_KNOT = 2  # a motion from a standstill: its tail starts at this knot of a standing plan
 START_WAIT_S = 2.0  # s: an update that comes while the motion is being started waits this long
 WORKER_WAIT_S = 30.0  # s: an update that comes while the re-solve worker loads its kernels waits this long
 
@@ -127,6 +131,7 @@ class Replanner:
         self.checks = 0  # online checks made
         self._plan_time = 0.0  # of the step being acted on
         self._held_since: float | None = None  # monotonic time the arms were held (moving obstacle)
+        self._standstill_failure = ""  # why the last motion from a standstill was not found
 
     def _moving(self) -> bool:
         """Some obstacle of the world moves (then the checks follow it in time)."""
@@ -178,7 +183,11 @@ class Replanner:
                     return None
                 outcome = self._release("the way ahead is clear again")
             else:
-                outcome = self._act(world, progress, "predicted obstacles ahead", obstacles_only=False)
+                outcome = None
+                if self._held_since is not None:  # standing: a motion from where the arms are
+                    outcome = self._from_standstill(world, running, "predicted obstacles ahead")
+                if outcome is None:
+                    outcome = self._act(world, progress, "predicted obstacles ahead", obstacles_only=False)
             repeated = outcome.verdict == "held" and self.outcomes and self.outcomes[-1].verdict == "held"
             if not repeated:  # (a hold is told once, not at every check while it lasts)
                 self.outcomes.append(outcome)
@@ -313,6 +322,82 @@ class Replanner:
             self._release("a re-solved plan goes around")
         return ReplanOutcome("spliced", f"at knot {knot}: {what}", knot, solve_s, prepare_s,
                              splice.iterations, info)
+
+    def from_standstill(self, what: str) -> ReplanOutcome | None:
+        """``_from_standstill`` in the world as it is now, for whoever holds the arms (the online
+        checks do it themselves when they held them)."""
+        with self._lock:
+            progress = self.executor.progress()
+            if not _plan_moving(progress):
+                return None
+            outcome = self._from_standstill(self.world_now(), progress[3], what)
+            if outcome is not None:
+                self.outcomes.append(outcome)
+                self._event("resolve", f"{outcome.verdict}: {outcome.detail}")
+            return outcome
+
+    def _from_standstill(self, world: Problem, running: Plan, what: str) -> ReplanOutcome | None:
+        """Held at a standstill (``Executor.standstill``): the game solved from where the arms
+        stand, at rest, in the world as it will be (a fresh motion to the goals, not a splice
+        into the running plan, whose way ahead is what is blocked), taken by the loop in place
+        of the hold. None when the arms are not standing yet or no such motion was found (the
+        hold goes on, or the usual re-solve); what failed is told once."""
+        standstill = self.executor.standstill()
+        if standstill is None:
+            return None
+        plan_time, q = standstill
+        started = time.perf_counter()
+        now_knot = min(int(plan_time / running.dt), running.steps - 1)
+        standing = standing_plan(running, q, STANDSTILL_KNOT + max(1, running.steps - now_knot))
+        restart_s = (STANDSTILL_KNOT - 1) * running.dt - 2.0 / self.rate_hz  # still standing there
+        # the tail starts at the standing plan's knot: a segment after the restart, which comes
+        # when the solve and its stream are done
+        lead = self.expected_s() + STANDSTILL_KNOT * running.dt - restart_s
+        tail_world = swept(advanced(world, lead), self.prediction_s, kinds=("box", "cylinder"))
+        failure = ""
+        for stretch in STRETCHES:  # a tail over the jerk limit is solved again, slower
+            options = dataclasses.replace(self.options, stretch=stretch)
+            try:
+                splice = self.worker.solve(standing, tail_world, STANDSTILL_KNOT, options,
+                                           timeout=max(2.0, 4 * options.planner.time_limit))
+            except (ProblemError, TimeoutError, WorkerError) as exc:
+                failure = f"{type(exc).__name__}: {exc}"
+                break
+            solve_s = time.perf_counter() - started
+            if not splice.success:
+                failure = f"the re-solve failed: {splice.tail.message}"
+                break
+            t_prep = time.perf_counter()
+            try:
+                prepared = prepare_splice(splice.plan, STANDSTILL_KNOT, self.limits, self.rate_hz,
+                                          f"{what}: {splice.iterations} iterations, "
+                                          f"{splice.solve_time_s * 1e3:.1f} ms ({splice.tail.route}"
+                                          f"{f', tail x{stretch:g}' if stretch > 1 else ''})")
+            except PlanRejected as exc:
+                failure = f"the motion violates the limits: {exc.report.summary()}"
+                continue
+            except ValueError as exc:
+                failure = f"the motion's stream could not be computed: {exc}"
+                break
+            prepared.restart_s = restart_s
+            self.recent_s.append(time.perf_counter() - started)
+            self.executor.offer_splice(prepared)
+            if not prepared.taken.wait(SPLICE_WAIT_S):
+                prepared.settle("not taken")
+            if prepared.verdict != "spliced":
+                failure = f"not taken: {prepared.verdict}"
+                break
+            self.executor.record_spliced_plan(prepared.plan)
+            since = self._held_since
+            self._held_since, self._standstill_failure = None, ""
+            held = f"held {time.monotonic() - since:.2f} s" if since is not None else "held"
+            return ReplanOutcome("spliced", f"from the standstill ({held}): {what}",
+                                 STANDSTILL_KNOT, solve_s, time.perf_counter() - t_prep,
+                                 splice.iterations, splice.summary())
+        if failure != self._standstill_failure:  # (told once while it stays the same)
+            self._standstill_failure = failure
+            self._event("resolve", f"no motion from the standstill: {failure}")
+        return None
 
     def _window(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
         """The running plan from ``now_knot`` over the prediction window (or to its end with

@@ -30,6 +30,10 @@ class PreparedSplice:
     goal_q: np.ndarray
     swap_before_s: float  # plan time (s): the segment ending at knot - 1 ends here
     detail: str = ""
+    # A motion from a standstill (``Replanner`` on a held plan clock): the plan starts where
+    # the held arms stand, at rest; the loop takes it only while the clock is held at rate 0,
+    # and goes on from this plan time (up to which the plan stands still there).
+    restart_s: float | None = None
     taken: threading.Event = field(default_factory=threading.Event)
     verdict: str = ""  # set by the loop: "spliced" or why not
 
