@@ -39,6 +39,12 @@ MIN_GAIN = 0.01  # plans within this share of their straight line are left alone
 BISECTIONS = 4  # one beta for every arm, to 1/16
 ARM_BISECTIONS = 2  # then each arm's below that, to a quarter of it,
 SUSPECTS = 6  # failing knots a trial checks first
+# m: a knot keeps what it must unless it falls this much short. A knot that keeps no more than
+# it must at beta 1 (closer than the clearance plus the margin) and that the shrink barely
+# moves (an arm on its chord, a knot at the goal) would otherwise pass or fail on the rounding
+# of its recomputed distance: measured, one rounding-level change in the game's iterate took a
+# full-range cell_obs plan from 1.019 to 1.044 of its straight line. The validator decides.
+KNOT_TOLERANCE = 1e-6
 ARM_PASS_ABOVE = 0.02  # for the arms the common factor leaves longer than this share of their line
 
 
@@ -125,9 +131,9 @@ def shorten(motion: Motion, goal: np.ndarray, validator: CellValidator,
     def knots_keep(beta: np.ndarray) -> bool:
         nonlocal suspects
         q = shrunk(motion, goal, beta)[0]
-        if len(suspects) and np.any(least(q, suspects) < need[suspects]):
+        if len(suspects) and np.any(least(q, suspects) < need[suspects] - KNOT_TOLERANCE):
             return False  # a trial that fails mostly fails where the last one did
-        short = np.nonzero(least(q) < need)[0]
+        short = np.nonzero(least(q) < need - KNOT_TOLERANCE)[0]
         if len(short):
             suspects = short[:SUSPECTS]
         return not len(short)

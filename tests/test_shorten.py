@@ -9,6 +9,7 @@ import pytest
 
 from ilqarm_exec.execution.check import check_plan
 from planner.collision import CellCollision
+from planner.problem import parse_obstacle
 from planner.scenarios import GeneratorSettings, generate
 from planner.shorten import shorten, shrunk
 from planner.strategy import StrategyOptions, plan
@@ -277,3 +278,94 @@ def test_an_early_iterate_no_shrink_improves_is_taken_as_it_is_when_short_enough
     assert report.valid and notes == {} and motion[0] is short.q
     assert solver.refine(wide.q, wide.qd, wide.qdd, True) is None
     assert solver.refine(short.q, short.qd, short.qdd, False) is None  # at convergence: shortened or nothing
+
+
+def _profile(T: int, dt: float, shape: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A scalar double-integrator motion s(t), s'(t), s''(t) at T+1 knots from rest to rest:
+    "ramp" 0 -> 1 (accelerate, then brake), "bump" 0 -> 1 -> 0."""
+    signs = {"ramp": [1, -1], "bump": [1, -1, -1, 1]}[shape]
+    acc = np.repeat(np.array(signs, float), T // len(signs))
+    s, v = np.zeros(T + 1), np.zeros(T + 1)
+    for t in range(T):
+        v[t + 1] = v[t] + dt * acc[t]
+        s[t + 1] = s[t] + dt * v[t] + 0.5 * dt * dt * acc[t]
+    peak = s.max() if shape == "bump" else s[-1]
+    return s / peak, v / peak, acc / peak
+
+
+def _bump(T: int, dt: float, first: int, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_profile`` "bump" over steps first .. first + steps of T, at rest elsewhere."""
+    out = [np.zeros(T + 1), np.zeros(T + 1), np.zeros(T)]
+    s, v, acc = _profile(steps, dt, "bump")
+    out[0][first:first + steps + 1], out[1][first:first + steps + 1], out[2][first:first + steps] = s, v, acc
+    return out[0], out[1], out[2]
+
+
+def test_a_knot_the_shrink_barely_moves_close_to_something_does_not_block_the_shrink():
+    """One arm detours for nothing in the first half of its motion; in the second half it is on
+    its chord but for a sideways bump of 1e-7 rad, and passes a sphere closer than the
+    clearance plus the knots' margin (still clear of the clearance). Shrinking the detour moves
+    the arm there by a few 1e-8 m toward the sphere: nothing, but a strict comparison with what
+    the knot kept before refused every shrink (so did rounding: a full-range cell_obs plan went
+    from 1.019 to 1.044 of its straight line on a rounding-level change of the game's
+    iterate). Twelve sizes of the detour."""
+    T = 40
+    s, v, a = _profile(T, 0.1, "ramp")
+    for problem in generate("cell", 8, seed=0):  # the first whose straight line is clear
+        problem = replace(problem, horizon=T * problem.dt, arms=problem.arms[1:])  # a1 alone
+        start, goal = np.array([a.start for a in problem.arms]), _goal(problem)
+        chord = goal - start
+        line = (start + s[:, None, None] * chord, v[:, None, None] * chord, a[:, None, None] * chord)
+        if CellValidator(problem, CellCollision(problem)).validate(*line).valid:
+            break
+    dt = problem.dt
+    assert dt == 0.1
+    detour, tiny = _bump(T, dt, 0, T // 2), _bump(T, dt, T // 2, T // 2)
+    side = np.zeros(6)
+    side[0] = 1.0  # the base: sideways in the horizontal plane, away from the floor
+    side -= chord[0] * (side @ chord[0]) / (chord[0] @ chord[0])
+    side /= np.linalg.norm(side)
+    cell = CellCollision(problem)
+    knot = 3 * T // 4
+
+    def motion_and_sphere(size: float, sign: float):
+        q = start + s[:, None, None] * chord
+        qd, qdd = v[:, None, None] * chord, a[:, None, None] * chord
+        # a sphere beside the flange at knot 3T/4, 12 mm from the arm at its closest over
+        # the motion (clearance 10 mm, the knots' margin 4 mm)
+        _, w1, _ = cell.capsule_axes(q[knot][None])
+        flange = w1[0, 0, len(problem.robot.capsules) - 1]
+        out = flange - cell.bases[0, :3, 3]
+        out[2] = 0.0
+        out /= np.linalg.norm(out)
+        for (x, xd, xdd), scale in ((detour, size), (tiny, sign * 1e-7)):
+            q[:, 0] += scale * x[:, None] * side
+            qd[:, 0] += scale * xd[:, None] * side
+            qdd[:, 0] += scale * xdd[:, None] * side
+        dense = q[:-1, None] + qd[:-1, None] * np.linspace(0, dt, 5)[:4, None, None]
+        dense = np.concatenate([dense.reshape(-1, 1, 6), q[-1:]])
+        centre = flange + out * 0.15
+        for _ in range(4):  # slide it along ``out`` to 12 mm from the arm
+            gap = cell.sphere_distances(dense, np.repeat(centre[None], len(dense), 0), 0.05).min()
+            centre = centre - out * (gap - 0.012)
+        return (q, qd, qdd), centre
+
+    def near(q: np.ndarray, centre: np.ndarray) -> float:  # the arm to the sphere around knot 3T/4
+        return float(cell.sphere_distances(q[knot - 2:knot + 3], np.repeat(centre[None], 5, 0), 0.05).min())
+
+    for size in np.linspace(0.7, 1.2, 12):
+        motion, centre = motion_and_sphere(size, 1.0)
+        if near(shrunk(motion, goal, 0.0)[0], centre) > near(motion[0], centre):
+            motion, centre = motion_and_sphere(size, -1.0)  # the tiny bump away from the sphere
+        q, qd, qdd = motion
+        assert near(shrunk(motion, goal, 0.0)[0], centre) < near(q, centre)
+        sphere = {"type": "sphere", "center": centre.tolist(), "radius": 0.05}
+        world = replace(problem, obstacles=(parse_obstacle(sphere, "obstacles[0]"),))
+        validator = CellValidator(world, CellCollision(world))
+        before = validator.validate(q, qd, qdd)
+        assert before.valid and before.min_distance < world.clearance + 0.004
+        result = shorten((q, qd, qdd), goal, validator)
+        assert result is not None, f"a detour of {size:.2f} rad: no shrink"
+        _, report, record = result
+        assert report.valid and record.beta[0] < 1.0
+        assert record.path_length_after < record.path_length_before - 0.1
