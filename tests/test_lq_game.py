@@ -360,6 +360,19 @@ def test_recursion_by_groups_of_arms_in_contact_equals_the_dense_one(rng, N, con
     np.testing.assert_allclose(unknown.P, dense.P, atol=1e-9 * (1 + np.abs(dense.P).max()), rtol=0)
 
 
+def test_recursion_over_a_long_horizon_stays_the_dense_one(rng):
+    """76 steps (a 7.6 s plan) with the arms in contact at three late steps: the compiled
+    recursion's value functions stay symmetric, so its strategies stay the dense recursion's
+    to rounding (updating whole rows without mirroring them let an asymmetric part grow 2-3x per
+    step backward: P off by 4e-4 of its size here, by 1e6 on a full-range cell_obs plan)."""
+    from planner import lq_game
+
+    game = arm_contact_game(rng, 2, 76, [(49, 0, 1), (50, 0, 1), (51, 0, 1)])
+    grouped, dense = lq_game.solve_lq_game(game), lq_game._solve_dense(game)
+    np.testing.assert_allclose(grouped.P, dense.P, atol=1e-9 * np.abs(dense.P).max(), rtol=0)
+    np.testing.assert_array_equal(grouped.Z, grouped.Z.transpose(0, 2, 1))
+
+
 def test_structured_recursion_reports_a_singular_system():
     from planner import lq_game
 
