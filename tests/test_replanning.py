@@ -259,7 +259,7 @@ def test_held_arms_move_off_from_their_standstill_on_a_fresh_plan(sim_cell, cros
     """Held at a standstill off the plan's knots (what the replanner does for a moving obstacle
     in the way), the arms need not wait for their old way to clear: the game solved from where
     they stand, at rest, is taken in place of the hold, without a jump, and they reach the
-    goals. Offered while they still move, such a motion is refused."""
+    goals. Asked for while they still move, there is none (no standstill to start from)."""
     problem, plan = cross_and_plan
     observer = Observer()
     executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)

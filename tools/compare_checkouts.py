@@ -4,6 +4,7 @@
     python tools/compare_checkouts.py /tmp/old . problems/*.toml --out compare.jsonl
     python tools/compare_checkouts.py /tmp/old . problems/ --planner ilq --time-limit 10
     python tools/compare_checkouts.py /tmp/old . inst/* --repeat 3   # fastest of 3 per checkout
+    python tools/compare_checkouts.py /tmp/old . inst/cell --planner rrtconnect  # the baseline's kernels
 
 Each checkout runs in its own long-lived worker process (its own code, its own compiled
 kernels, warmed up on the first problem before timing starts); the problems are handed to the
@@ -35,6 +36,10 @@ WORKER = textwrap.dedent('''
     if planner == "ilq":
         from planner.solver import PlannerOptions, plan
         options = PlannerOptions(time_limit=time_limit)
+    elif planner == "rrtconnect":  # the baseline (it shares the collision kernels)
+        from planner.baselines import get_planner
+        rrt = get_planner("rrtconnect")
+        plan, options = (lambda problem, limit: rrt(problem, time_limit=limit)), time_limit
     else:
         from dataclasses import replace
         from planner.strategy import StrategyOptions, plan
@@ -76,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("old", type=Path, help="checkout A (e.g. a worktree of an older commit)")
     ap.add_argument("new", type=Path, help="checkout B")
     ap.add_argument("problems", nargs="+", type=Path, help="problem files or directories of them")
-    ap.add_argument("--planner", choices=("strategy", "ilq"), default="strategy")
+    ap.add_argument("--planner", choices=("strategy", "ilq", "rrtconnect"), default="strategy")
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--out", type=Path, help="per-problem results (JSON lines)")
     ap.add_argument("--repeat", type=int, default=1, help="plans per problem and checkout; the fastest counts")

@@ -353,7 +353,9 @@ class Executor:
         elif offer.plan.arm_names != self.link.arm_names:
             verdict = "not a plan of this cell's arms"
         elif offer.restart_s is not None:
-            return self._take_restart(offer, stream, result)
+            verdict = self._take_restart(offer, stream, result)
+            if verdict == "spliced":
+                return verdict
         elif next_s > offer.swap_before_s:
             verdict = (f"too late: plan time {stream.plan_time_s:.3f} s, the splice at knot "
                        f"{offer.knot} needed it before {offer.swap_before_s:.3f} s")
@@ -373,7 +375,8 @@ class Executor:
     def _take_restart(self, offer: PreparedSplice, stream: PlanClockStream, result: ExecutionResult) -> str:
         """A motion from the standstill (``PreparedSplice.restart_s``): taken only while held at
         rate 0 with the arms commanded where the offer's table stands at ``restart_s``; the
-        stream goes on from there on the new table and the hold ends."""
+        stream goes on from there on the new table and the hold ends. Returns "spliced" (and
+        settles the offer) or why not (``_take_splice`` refuses it)."""
         standstill = self._standstill
         start_q = offer.table.planned(offer.restart_s / offer.table.period)
         if standstill is None or not self._hold_reason:
@@ -392,9 +395,6 @@ class Executor:
                                           f"the new plan from {offer.restart_s:.3f} s; {offer.detail}".rstrip("; "))
             offer.settle("spliced")
             return "spliced"
-        result.splices_refused += 1
-        self._event(result, "splice_refused", f"{verdict}; {offer.detail}".rstrip("; "))
-        offer.settle(verdict)
         return verdict
 
     def _loop(self, plan: Plan, interp: PlanInterpolator, table: CommandTable,
