@@ -3,8 +3,8 @@
 Capsule-capsule distance = segment-segment distance minus both radii (Ericson, Real-Time
 Collision Detection, 5.1.9), compiled with numba: the scalar functions are called from the
 collision kernels and, through the batched numpy-facing wrappers, from everything else. From
-Python one coal call costs ~1.4 us; this costs ~0.01 us per pair inside a kernel. tests/test_geometry.py checks
-it against coal.
+Python one coal call costs ~1.4 us; this costs well under 0.1 us per pair inside a kernel.
+tests/test_geometry.py checks it against coal.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ def _segment_params(p1x, p1y, p1z, q1x, q1y, q1z, p2x, p2y, p2z, q2x, q2y, q2z
                     ) -> tuple[float, float]:
     """Parameters (s, t) in [0, 1] of the closest points p1 + s (q1 - p1) and p2 + t (q2 - p2).
 
-    Scalars in, scalars out, inlined: numba compiles 3-vector views and non-inlined calls
-    that carry arrays into reference counting that costs ~10x the arithmetic (measured: 150
-    and 80 against 8 ns per capsule pair)."""
+    Scalars in, scalars out, inlined: numba reference-counts the 3-vector views the callers
+    used to pass, which cost more than the arithmetic (the cell's pair kernel: 88 -> 64 us per
+    call, ``tools/bench_kernels.py``)."""
     d1x, d1y, d1z = q1x - p1x, q1y - p1y, q1z - p1z
     d2x, d2y, d2z = q2x - p2x, q2y - p2y, q2z - p2z
     rx, ry, rz = p1x - p2x, p1y - p2y, p1z - p2z

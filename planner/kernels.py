@@ -163,7 +163,8 @@ def _riccati_step(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray, r: np.
                 for b in range(n):
                     Zi[qc + DOF, b] += dt * Zi[qc, b]
         # + Q + P'W - GA'P over full rows, which vectorize: the whole matrix costs less than its
-        # upper triangle alone (measured: 12.8 -> 8.8 us per two-arm step; mirrored below)
+        # upper triangle alone (a coupled two-arm step 12.7 -> 8.0 us, tools/bench_kernels.py;
+        # mirrored below)
         for a in range(n):
             for b in range(n):
                 Zi[a, b] += Q[i, a, b]
@@ -191,8 +192,8 @@ def _riccati_step(dt: float, Q: np.ndarray, l: np.ndarray, R: np.ndarray, r: np.
                         Zi[a, b] += pa * RPa[k, b]
                     zeta[i, a] += pa * RPa[k, n]
         # Z is symmetric; its rounding is not, and the game's recursion can grow an asymmetric
-        # part backward in time (measured: x2-3 per step on a full-range cell_obs game, P off
-        # by 1e6 at t = 0): keep the upper triangle, mirrored
+        # part backward in time over long horizons (test_recursion_over_a_long_horizon_stays_
+        # the_dense_one): keep the upper triangle, mirrored
         for a in range(n):
             for b in range(a):
                 Zi[a, b] = Zi[b, a]

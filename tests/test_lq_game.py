@@ -363,8 +363,8 @@ def test_recursion_by_groups_of_arms_in_contact_equals_the_dense_one(rng, N, con
 def test_recursion_over_a_long_horizon_stays_the_dense_one(rng):
     """76 steps (a 7.6 s plan) with the arms in contact at three late steps: the compiled
     recursion's value functions stay symmetric, so its strategies stay the dense recursion's
-    to rounding (updating whole rows without mirroring them let an asymmetric part grow 2-3x per
-    step backward: P off by 4e-4 of its size here, by 1e6 on a full-range cell_obs plan)."""
+    to rounding (updating whole rows without mirroring them let an asymmetric part grow
+    backward in time, and the strategies drift away from the dense recursion's)."""
     from planner import lq_game
 
     game = arm_contact_game(rng, 2, 76, [(49, 0, 1), (50, 0, 1), (51, 0, 1)])

@@ -62,7 +62,7 @@ from planner.updates import WorldUpdate, advanced, apply_update, parse_update, s
 from .check import PlanRejected
 from .executor import Executor
 from .solve_worker import SolveWorker, WorkerError
-from .splicing import prepare_splice
+from .splicing import PreparedSplice, prepare_splice
 
 STRETCHES = (1.0, 1.25, 1.6)  # tail horizons tried while the executor refuses the tail's jerk
 FIRST_SOLVE_GUESS_S = 0.25  # s: the expected solve + preparation time before any was measured
@@ -291,11 +291,8 @@ class Replanner:
             t_prep = time.perf_counter()
             try:
                 streamed = self.executor.streamed()  # (prepare_splice checks it shares the knots)
-                prepared = prepare_splice(splice.plan, knot, self.limits, self.rate_hz,
-                                          f"{what}: {splice.iterations} iterations, "
-                                          f"{splice.solve_time_s * 1e3:.1f} ms ({splice.tail.route}"
-                                          f"{f', tail x{stretch:g}' if stretch > 1 else ''})",
-                                          running=streamed[1:] if streamed is not None else None)
+                prepared = self._prepare(splice, knot, stretch, what,
+                                         running=streamed[1:] if streamed is not None else None)
                 break
             except PlanRejected as exc:
                 rejected = exc
@@ -310,14 +307,9 @@ class Replanner:
                                         f"the spliced plan violates the limits: {rejected.report.summary()}",
                                         solve_s, info)
         prepare_s = time.perf_counter() - t_prep
-        self.recent_s.append(time.perf_counter() - started)
-        self.executor.offer_splice(prepared)
-        if not prepared.taken.wait(SPLICE_WAIT_S):
-            prepared.settle("not taken")
-        if prepared.verdict != "spliced":
+        if self._offer(prepared, started) != "spliced":
             return self._unsafe_or_keep(running, world, now_knot, knot, f"splice {prepared.verdict}",
                                         solve_s, info, verdict="late")
-        self.executor.record_spliced_plan(prepared.plan)
         if self._held_since is not None:  # the new plan goes around: move on
             self._release("a re-solved plan goes around")
         return ReplanOutcome("spliced", f"at knot {knot}: {what}", knot, solve_s, prepare_s,
@@ -369,10 +361,7 @@ class Replanner:
                 break
             t_prep = time.perf_counter()
             try:
-                prepared = prepare_splice(splice.plan, STANDSTILL_KNOT, self.limits, self.rate_hz,
-                                          f"{what}: {splice.iterations} iterations, "
-                                          f"{splice.solve_time_s * 1e3:.1f} ms ({splice.tail.route}"
-                                          f"{f', tail x{stretch:g}' if stretch > 1 else ''})")
+                prepared = self._prepare(splice, STANDSTILL_KNOT, stretch, what)
             except PlanRejected as exc:
                 failure = f"the motion violates the limits: {exc.report.summary()}"
                 continue
@@ -380,14 +369,9 @@ class Replanner:
                 failure = f"the motion's stream could not be computed: {exc}"
                 break
             prepared.restart_s = restart_s
-            self.recent_s.append(time.perf_counter() - started)
-            self.executor.offer_splice(prepared)
-            if not prepared.taken.wait(SPLICE_WAIT_S):
-                prepared.settle("not taken")
-            if prepared.verdict != "spliced":
+            if self._offer(prepared, started) != "spliced":
                 failure = f"not taken: {prepared.verdict}"
                 break
-            self.executor.record_spliced_plan(prepared.plan)
             since = self._held_since
             self._held_since, self._standstill_failure = None, ""
             held = f"held {time.monotonic() - since:.2f} s" if since is not None else "held"
@@ -398,6 +382,25 @@ class Replanner:
             self._standstill_failure = failure
             self._event("resolve", f"no motion from the standstill: {failure}")
         return None
+
+    def _prepare(self, splice, knot: int, stretch: float, what: str, running=None) -> PreparedSplice:
+        """``prepare_splice`` of a re-solve (PlanRejected / ValueError as there), its detail
+        naming the update, the solve and the tail's stretch."""
+        return prepare_splice(splice.plan, knot, self.limits, self.rate_hz,
+                              f"{what}: {splice.iterations} iterations, "
+                              f"{splice.solve_time_s * 1e3:.1f} ms ({splice.tail.route}"
+                              f"{f', tail x{stretch:g}' if stretch > 1 else ''})", running=running)
+
+    def _offer(self, prepared: PreparedSplice, started: float) -> str:
+        """Hand a prepared splice to the loop (the time since ``started`` counts as a re-solve's)
+        and wait for its verdict; a spliced plan goes to the observer."""
+        self.recent_s.append(time.perf_counter() - started)
+        self.executor.offer_splice(prepared)
+        if not prepared.taken.wait(SPLICE_WAIT_S):
+            prepared.settle("not taken")
+        if prepared.verdict == "spliced":
+            self.executor.record_spliced_plan(prepared.plan)
+        return prepared.verdict
 
     def _window(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
         """The running plan from ``now_knot`` over the prediction window (or to its end with
