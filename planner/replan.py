@@ -46,10 +46,12 @@ from .plan import Plan
 from .problem import Problem
 from .robot import DOF
 from .solver import ILQGameSolver, PlannerOptions, state_change_controls
-from .states import check_states, minimum_duration
+from .states import GOAL_DWELL_S, check_states, minimum_duration
 from .validate import COLLISION_ISSUE, CellValidator, ValidationReport
 
 SEGMENTS_AHEAD = 2  # the splice knot is at least this many knots after the executing segment's start
+GOAL_WAIT_S = 5.0  # s: a tail may arrive this much later than planned to wait for a moving sphere at its goal
+GOAL_LEAD_S = 0.5  # s: ... then its goal clear of the sphere from this long before it ends there
 
 
 @dataclass(frozen=True)
@@ -135,9 +137,38 @@ def tail_problem(running: Plan, world: Problem, knot: int,
     if not math.isclose(running.dt, world.dt, rel_tol=0, abs_tol=1e-12):
         raise ProblemError("dt", f"the update's dt {world.dt} is not the running plan's {running.dt}")
     steps = tail_steps(running, world, knot, options)
+    arms = _tail_arms(running, world, knot)
+    if any(o.moves and o.type == "sphere" for o in world.obstacles):
+        cell = cell or CellCollision(world)
+        need = world.clearance + options.planner.weights.safety_margin  # (where the cost lets go)
+        steps = _after_the_goals_are_clear(arms, world, cell, steps, need)
     problem = dataclasses.replace(world, name=f"{world.name}@{knot}", horizon=steps * world.dt,
-                                  arms=_tail_arms(running, world, knot), warnings=())
+                                  arms=arms, warnings=())
     return check_states(problem, cell)
+
+
+def _after_the_goals_are_clear(arms, world: Problem, cell: CellCollision, steps: int, need: float) -> int:
+    """The first horizon (steps, >= ``steps``) such that the goals stay ``need`` (m) from the
+    moving spheres from ``GOAL_LEAD_S`` before it (the final approach) to ``GOAL_DWELL_S`` after: a sphere passing through where an arm is to stop is waited for
+    (the game keeps the arm out of its way meanwhile) rather than no re-solve at all. ``steps``
+    when they are clear already, or when none is within ``GOAL_WAIT_S`` (then the goal check
+    says why)."""
+    dt = world.dt
+    step = dt / 2  # the goal checked every half step
+    lead = int(round(GOAL_LEAD_S / step))
+    grid = steps * dt - lead * step + np.arange(0.0, GOAL_LEAD_S + GOAL_WAIT_S + GOAL_DWELL_S + step / 2, step)
+    goal = np.array([a.goal for a in arms])
+    q = np.repeat(goal[None], len(grid), axis=0)
+    clear = np.ones(len(grid), bool)
+    for o in cell.moving_spheres:
+        centres = o.center[None] + o.velocity[None] * grid[:, None]
+        clear &= cell.sphere_distances(q, centres, o.radius) >= need
+    span = lead + int(round(GOAL_DWELL_S / step))
+    for extra in range(0, int(round(GOAL_WAIT_S / dt)) + 1):
+        first = 2 * extra  # grid index of (the horizon steps + extra) - the lead
+        if first + span < len(grid) and clear[first:first + span + 1].all():
+            return steps + extra
+    return steps
 
 
 def warm_controls(running: Plan, tail: Problem, knot: int) -> np.ndarray:
@@ -266,24 +297,30 @@ class AheadReport:
 
 def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: int, to_knot: int,
                  margin: float = 0.0, substeps: int = 4, standing_s: float | None = None,
-                 models: CellModels | None = None) -> AheadReport:
+                 models: CellModels | None = None, moving_only: bool = False) -> AheadReport:
     """The running plan between two knots in ``world`` (its obstacles where they are at plan
-    time ``plan_time_s``): static obstacles, the floor and the arms by ``prefix_report``; each
-    moving obstacle (a velocity) where it will be at each checked moment (the knots and
-    ``substeps`` points of each step, the plan's own constant-acceleration motion), at the
-    clearance plus ``margin``. A plan clock slower than real time only makes the arms arrive
+    time ``plan_time_s``): static obstacles, the floor and the arms by ``prefix_report``, at the
+    clearance (they are where the plan was checked against); each moving obstacle (a velocity)
+    where it will be at each checked moment (the knots and ``substeps`` points of each step, the
+    plan's own constant-acceleration motion, from where the arms are at plan time on), at the
+    clearance plus ``margin`` (what a moving
+    obstacle may come closer by before the next look). ``moving_only``: the moving obstacles
+    alone (the rest was checked before). A plan clock slower than real time only makes the arms arrive
     later than checked: the obstacle's positions are taken at the plan's time. ``standing_s``:
     the arms stand still (a held plan clock, or at the end of the plan) somewhere between
     ``from_knot`` and the next knot for that long from when they get there: both knot states
     against every position of the moving obstacles then. ``models``: kept collision models
     (checks made 10 times a second build none)."""
     moving = [o for o in world.obstacles if o.moves]
-    static = dataclasses.replace(world, obstacles=tuple(o for o in world.obstacles if o not in moving),
-                                 clearance=min(world.clearance + margin, 0.2), warnings=())
-    report = prefix_report(running, static, from_knot, to_knot, models)
-    # (a piece of a plan does not end at its goal, at rest: only its collisions are issues here)
-    out = AheadReport(report.collision_free, report.min_distance,
-                      [i for i in report.issues if i.startswith(COLLISION_ISSUE)])
+    if moving_only:
+        out = AheadReport(True, math.inf)
+    else:
+        static = dataclasses.replace(world, obstacles=tuple(o for o in world.obstacles if not o.moves),
+                                     warnings=())
+        report = prefix_report(running, static, from_knot, to_knot, models)
+        # (a piece of a plan does not end at its goal, at rest: only its collisions are issues here)
+        out = AheadReport(report.collision_free, report.min_distance,
+                          [i for i in report.issues if i.startswith(COLLISION_ISSUE)])
     if not moving:
         return out
 
@@ -294,6 +331,14 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
     q = running.q[ks] + running.qd[ks] * tau + 0.5 * running.qdd[ks] * tau ** 2
     q = np.concatenate([q, running.q[to_knot][None]])
     times = np.concatenate([(ks + frac) * running.dt, [to_knot * running.dt]]) - plan_time_s
+    k_now = math.floor(plan_time_s / running.dt + 1e-9)
+    if standing_s is None and from_knot <= k_now < to_knot:
+        # moments the arms have passed are not checked against where the obstacle is now: from
+        # where they are at plan time on
+        tau_now = plan_time_s - k_now * running.dt
+        q_now = running.q[k_now] + running.qd[k_now] * tau_now + 0.5 * running.qdd[k_now] * tau_now ** 2
+        ahead = times > 0
+        q, times = np.concatenate([q_now[None], q[ahead]]), np.concatenate([[0.0], times[ahead]])
     if standing_s is not None:  # standing: the same configurations at every moment
         moments = max(0.0, from_knot * running.dt - plan_time_s) + np.linspace(0.0, standing_s, 4 * substeps + 1)
         here = running.q[[from_knot, min(from_knot + 1, running.steps)]]

@@ -262,6 +262,65 @@ def test_ahead_report_follows_a_moving_obstacle_in_time(running, cross):
         prefix_report(running, static, 0, running.steps).collision_free
 
 
+def test_ahead_reports_margin_is_for_moving_obstacles_alone(running, cross):
+    """The margin a look ahead adds is for what moves: the arms' own distances and a static
+    obstacle's were checked at the clearance and stay where they were (clear at a margin larger
+    than the plan keeps from them); a moving sphere 2 cm beyond the clearance is clear without
+    the margin and not with 4 cm of it. ``moving_only`` looks at the moving obstacles alone."""
+    from planner.collision import CellCollision
+    from planner.replan import ahead_report
+
+    k = running.steps - 1  # the arms (almost) at rest at their goals: one place at both moments
+    wrist = CellCollision(cross).frames(running.q[k][None]).poses[0][0, 5, :3, 3]
+    centre = wrist + np.array([0.0, 0.0, 0.25])
+    bare = CellCollision(dataclasses.replace(cross, obstacles=()))
+    here = Obstacle("sphere", centre + np.array([0.0, 0.0, 0.2]), radius=0.05)  # static
+    static_world = dataclasses.replace(cross, obstacles=(here,))
+    static = ahead_report(running, static_world, 0.0, 0, running.steps)
+    assert static.collision_free
+    margin = static.min_distance + 0.05  # more than the plan keeps from anything static
+    assert ahead_report(running, static_world, 0.0, 0, running.steps, margin).collision_free
+
+    v = np.array([1e-4, 0.0, 0.0])  # moving (barely: the same distance at both checked moments)
+    radius = float(bare.sphere_distances(running.q[k:k + 2], np.stack([centre, centre]), 0.0).min()) \
+        - cross.clearance - 0.02
+    ball = Obstacle("sphere", centre - v * k * cross.dt, radius=radius, id="b", velocity=v)
+    world = dataclasses.replace(cross, obstacles=(ball, here))
+    assert ahead_report(running, world, 0.0, k, k + 1, substeps=1).collision_free
+    near = ahead_report(running, world, 0.0, k, k + 1, 0.04, substeps=1)
+    assert not near.collision_free and near.issues[0].startswith("moving obstacle b ")
+    alone = ahead_report(running, world, 0.0, k, k + 1, 0.04, substeps=1, moving_only=True)
+    assert not alone.collision_free and alone.issues == near.issues
+    assert ahead_report(running, static_world, 0.0, 0, running.steps, moving_only=True).issues == []
+
+
+def test_a_tail_waits_for_a_moving_sphere_passing_through_a_goal(running, cross):
+    """A sphere that crosses a1's goal just when the tail would end there: the tail's horizon
+    grows until the goal stays clear for the dwell after it (rather than no re-solve: the goal
+    "in collision"), and the game solves it, clear of the sphere moment by moment. A sphere that
+    stays on the goal is still refused, naming it."""
+    from planner.collision import CellCollision
+    from planner.replan import ReplanOptions, ahead_report, tail_steps
+
+    knot = 20
+    T = tail_steps(running, cross, knot, ReplanOptions()) * cross.dt
+    goals = np.array([a.goal for a in cross.arms])
+    wrist = CellCollision(cross).frames(goals[None]).poses[0][1, 5, :3, 3]
+    v = np.array([0.0, 0.2, 0.0])
+    ball = Obstacle("sphere", wrist - v * T, radius=0.05, id="ball", velocity=v)  # on the goal at T
+    world = dataclasses.replace(cross, obstacles=(ball,))
+    tail = tail_problem(running, world, knot)
+    assert tail.horizon >= T + 0.2  # (the sphere needs its radius and the wrist's over 0.2 m/s to pass)
+    assert tail.horizon <= T + 3.0
+    result = replan(running, world, knot)
+    assert result.success, result.tail.message
+    report = ahead_report(result.tail, world, 0.0, 0, result.tail.steps)
+    assert report.collision_free, report.issues
+    staying = dataclasses.replace(ball, center=wrist, velocity=np.array([1e-4, 0.0, 0.0]))
+    with pytest.raises(ProblemError, match=r"arms\[1\]\.goal"):
+        tail_problem(running, dataclasses.replace(cross, obstacles=(staying,)), knot)
+
+
 def test_a_moving_sphere_is_where_it_is_at_each_configurations_time(cross, running):
     """CellCollision: a sphere with a velocity at time t measures like a static sphere at
     centre + velocity t, distances and gradients (finite differences)."""

@@ -86,6 +86,45 @@ def test_an_obstacle_dropped_on_the_way_ahead_stops_every_arm(sim_cell, cross_an
     assert "unsafe" in result.reason or "touch" in result.reason
 
 
+def test_a_moving_sphere_seen_seconds_ahead_is_gone_around_at_once(sim_cell, cross_and_plan, worker):
+    """A sphere whose predicted path crosses a1's way 2.5 s ahead -- far beyond the window in
+    which a moving obstacle holds or stops the arms -- is re-solved on the update that shows it,
+    while the game still has room: spliced at once, every arm reaches its goal without a stop,
+    and the commanded motion keeps the clearance from where the sphere really is."""
+    from planner.replan import ahead_report
+
+    problem, plan = cross_and_plan
+    k, at_s, radius = 30, 0.5, 0.06
+    cell = CellCollision(problem)
+    wrist = cell.frames(plan.q[k][None]).poses[0][1, 5, :3, 3]
+    v = np.array([0.0, 0.1, 0.0])
+    centre = wrist - v * (k * plan.dt - at_s)  # at a1's wrist when a1 gets there
+    sphere = {"id": "ball", "type": "sphere", "center": centre.tolist(), "radius": radius, "velocity": v.tolist()}
+
+    def send(replanner, outcomes):
+        outcomes.append(replanner.submit({"obstacles": [sphere]}))
+
+    observer = Observer()
+    executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig(), observer=observer)
+    replanner = Replanner(executor, problem, problem.robot.limits, 500.0, worker=worker)
+    outcomes = []
+    result = execute_with(sim_cell[1], plan, [(at_s, lambda: send(replanner, outcomes))], observer,
+                          executor=executor)
+    (outcome,) = outcomes
+    assert outcome.verdict == "spliced", outcome.detail
+    assert result.succeeded, result.reason
+    assert "abort" not in [e.kind for e in result.events] and "cancel" not in [e.kind for e in result.events]
+    # the running plan would have met it; the commanded motion keeps the clearance from it
+    ball = replanner.world.obstacles[-1]
+    assert ahead_report(plan, replanner.world, at_s, int(at_s / plan.dt), plan.steps).collision_free is False
+    t = np.array([c[0] for c in observer.commands]) * 1e-9
+    q = np.array([c[2] for c in observer.commands])
+    centres = ball.center[None] + ball.velocity[None] * (t - replanner.world_t)[:, None]
+    assert cell.sphere_distances(q, centres, radius).min() >= problem.clearance - 2e-3
+    for i, arm in enumerate(plan.arm_names):
+        assert np.max(np.abs(np.array(observer.states[arm][-1][1]) - problem.arms[i].goal)) <= 0.01
+
+
 def test_a_bad_update_changes_nothing(sim_cell, cross_and_plan, worker):
     problem, plan = cross_and_plan
     result, outcomes, _ = run_with_updates(sim_cell[1], problem, plan,

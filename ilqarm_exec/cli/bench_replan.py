@@ -16,7 +16,9 @@ Per run: outcome (reached the goals without a stop, or stopped), the updates sen
 spliced, and the measured motion's smallest distance to the sphere where it really was (the
 capsules of every arm against its true position at each state report) and between the arms,
 against the planner's clearance; the sphere is in the PyBullet cell too (``sim_control.SimWorld``:
-the cell moves it on at its velocity, and a contact with an arm faults the arm: counted).
+the cell moves it on at its velocity, and a contact with an arm faults the arm: counted). A run
+that stops is watched on until the sphere has gone its way (a second and a half past the plan's
+duration): a sphere that runs into stopped arms counts as much as arms that run into it.
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ def add_bench_replan(subparsers) -> None:
     p.add_argument("--runs", type=positive_int, default=10, help="runs of every scenario (default 10)")
     p.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated subset of {', '.join(SCENARIOS)}")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--verbose", action="store_true",
+                   help="print the execution's events (times from its start) of every run that stopped or "
+                        "came closer than the clearance")
     add_executor_arguments(p)
     p.set_defaults(func=cmd_bench_replan)
 
@@ -177,6 +182,10 @@ def cmd_bench_replan(args) -> int:
                     thread.start()
                     t_start = time.monotonic_ns()
                     res = executor.execute(plan)
+                    if sphere is not None:
+                        # the sphere goes on after a stop: watched (measured states, contacts)
+                        # until it has gone its way, as a stopped arm in a real cell would see it
+                        thread.join(max(0.0, (t_start * 1e-9 + plan.duration + 1.5) - time.monotonic()))
                     stop_sending.set()
                     thread.join(10)
                     sim_world.remove("crossing")  # (nothing to remove after a goal run)
@@ -190,9 +199,11 @@ def cmd_bench_replan(args) -> int:
                            "updates_failed": counts["refused"], "misses": res.deadline_misses,
                            "ticks": res.ticks, "checks": replanner.checks,
                            "stopped": any(e.kind in ("abort", "cancel") for e in res.events),
-                           "sim_contact": "CONTACT" in res.reason,
+                           "sim_contact": "CONTACT" in res.reason or "CONTACT" in tap.fault_codes.values(),
                            "verdicts": dict(collections.Counter(o.verdict for o in replanner.outcomes)),
-                           "last": [o.detail for o in replanner.outcomes if o.verdict != "kept"][-3:]}
+                           "events": sorted([(e.t_ns, e.kind, e.detail) for e in res.events] +
+                                            [(t_ns, "fault", f"{arm} {tap.fault_codes.get(arm, '')} (measured)")
+                                             for arm, t_ns in tap.first_fault.items()])}
                     if len(q):
                         row["inter_arm_mm"] = 1e3 * float(inter_arm_distances(problem, q).min())
                         if sphere is not None:
@@ -207,7 +218,7 @@ def cmd_bench_replan(args) -> int:
                         arm = names.index(next(iter(update["goals"])))
                         row["new_goal_error"] = float(np.max(np.abs(q[-1, arm] - arm_goal))) if len(q) else 1.0
                     rows[scenario].append(row)
-                    _print_run(scenario, row, problem.clearance)
+                    _print_run(scenario, row, problem.clearance, args.verbose, tap.started_ns or t_start)
                     k += 1
                     if not res.succeeded:  # go on from wherever the arms stopped
                         time.sleep(0.3)
@@ -217,7 +228,7 @@ def cmd_bench_replan(args) -> int:
     return EXIT_OK
 
 
-def _print_run(scenario: str, r: dict, clearance: float) -> None:
+def _print_run(scenario: str, r: dict, clearance: float, verbose: bool = False, start_ns: int = 0) -> None:
     extra = ""
     if "sphere_mm" in r:
         extra += f", sphere {r['sphere_mm']:.1f} mm"
@@ -228,9 +239,11 @@ def _print_run(scenario: str, r: dict, clearance: float) -> None:
           f"{r['splices']} splices "
           f"({r['refused']} late), inter-arm {r.get('inter_arm_mm', float('nan')):.1f} mm{extra}, "
           f"{r['misses']}/{r['ticks']} misses; verdicts {r['verdicts']}", flush=True)
-    if getattr(_print_run, "verbose", False):
-        for detail in r["last"]:
-            print(f"    {detail[:300]}")
+    close = min(r.get("sphere_mm", np.inf), r.get("inter_arm_mm", np.inf)) < clearance * 1e3
+    if verbose and (r["stopped"] or close or r["outcome"] != "succeeded"):
+        for t_ns, kind, detail in r["events"]:
+            if not (kind == "resolve" and detail.startswith("kept")):  # (the many "kept" are not what happened)
+                print(f"    {(t_ns - start_ns) * 1e-9:7.3f} s {kind}: {detail[:300]}")
 
 
 def _print_table(rows: dict[str, list[dict]], clearance: float) -> None:

@@ -55,6 +55,7 @@ class Tap:
         self.arm_names = tuple(arm_names)
         self.states: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = {a: [] for a in self.arm_names}
         self.first_fault: dict[str, int] = {}
+        self.fault_codes: dict[str, str] = {}  # the first fault's code per arm
         self.commands: list[tuple[int, np.ndarray]] = []
         self.started = threading.Event()
         self.started_ns = 0  # when the executor's start event came
@@ -72,6 +73,7 @@ class Tap:
             self.states[report.arm].append((recv_ns, np.array(report.q), np.array(report.qd)))
             if getattr(report.status, "name", "") == "FAULT":
                 self.first_fault.setdefault(report.arm, recv_ns)
+                self.fault_codes.setdefault(report.arm, getattr(report.fault, "name", str(report.fault)))
 
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         """(times ns (M,), configurations (M, arms, 6)): at every report of the first arm, the

@@ -31,8 +31,10 @@ a test). ``submit(update)``:
 
 ``start_online()`` adds the receding horizon for moving obstacles: every 0.1 s (``check``) the
 next 0.6 s of the running plan (the prediction window; with static obstacles only, all of
-it) is checked against the planning world of that moment, and re-solved (steps 3-6) when it is
-no longer clear; whatever is not clear in that window stops every arm. Between updates the
+it) is checked against the planning world of that moment, and the rest of it against where the
+moving spheres are predicted to go (``_clear_ahead``; an update of obstacles is checked so too),
+and re-solved (steps 3-6) when it is no longer clear; only what is not clear in the window
+holds or stops the arms. Between updates the
 obstacles are predicted at their last velocity; the window covers the time to the next check
 and a stop. A re-solve follows moving spheres in time (the game's collision model places them
 at each knot's time) and keeps clear of the volumes moving boxes and cylinders sweep over the
@@ -71,7 +73,7 @@ FIRST_SOLVE_GUESS_S = 0.25  # s: the expected solve + preparation time before an
 # late for 0.15 s: the running plan went on, unspliced)
 SPLICE_WAIT_S = 1.0  # s: how long to wait for the loop to take an offered splice
 PREDICTION_S = 0.6  # s: moving obstacles are kept clear of where they can be within this
-# m: the window is judged with this much more clearance, so that a moving obstacle coming
+# m: the window is judged with this much more clearance from moving obstacles, so that one coming
 # closer is acted on (re-solve, hold) while the plan just ahead is still clear
 WINDOW_MARGIN = 0.04
 ONLINE_PERIOD_S = 0.1  # s between two online checks (10 Hz)
@@ -178,16 +180,12 @@ class Replanner:
             world = self.world_now()
             running, plan_time = progress[3], progress[2]
             now_knot = min(int(plan_time / running.dt), running.steps - 1)
-            if self._window(running, world, plan_time, now_knot).collision_free:
+            if self._clear_ahead(running, world, plan_time, now_knot).collision_free:
                 if self._held_since is None:
                     return None
                 outcome = self._release("the way ahead is clear again")
             else:
-                outcome = None
-                if self._held_since is not None:  # standing: a motion from where the arms are
-                    outcome = self._from_standstill(world, running, "predicted obstacles ahead")
-                if outcome is None:
-                    outcome = self._act(world, progress, "predicted obstacles ahead", obstacles_only=False)
+                outcome = self._act(world, progress, "predicted obstacles ahead", obstacles_only=False)
             repeated = outcome.verdict == "held" and self.outcomes and self.outcomes[-1].verdict == "held"
             if not repeated:  # (a hold is told once, not at every check while it lasts)
                 self.outcomes.append(outcome)
@@ -255,12 +253,14 @@ class Replanner:
             return self._unsafe_or_keep(running, world, now_knot, None,
                                         f"the plan ends within {self.expected_s():.2f} s: no time to splice")
         if obstacles_only:  # keep a plan that clears them
-            ahead = self._window(running, world, plan_time, now_knot)
+            ahead = self._clear_ahead(running, world, plan_time, now_knot)
             if ahead.collision_free:
                 if self._held_since is not None:
                     return self._release("the way ahead is clear again")
                 return ReplanOutcome("kept", f"the running plan clears the new obstacles "
                                              f"(minimum distance {ahead.min_distance:.3f} m)", None)
+        if self._held_since is not None:
+            return self._while_held(world, running, what)
         ahead = ahead_report(running, world, plan_time, now_knot, knot, models=self.models)
         if not ahead.collision_free:
             return self._stop(f"the running plan is unsafe before any splice could take over: "
@@ -310,10 +310,23 @@ class Replanner:
         if self._offer(prepared, started) != "spliced":
             return self._unsafe_or_keep(running, world, now_knot, knot, f"splice {prepared.verdict}",
                                         solve_s, info, verdict="late")
-        if self._held_since is not None:  # the new plan goes around: move on
-            self._release("a re-solved plan goes around")
         return ReplanOutcome("spliced", f"at knot {knot}: {what}", knot, solve_s, prepare_s,
                              splice.iterations, info)
+
+    def _while_held(self, world: Problem, running: Plan, what: str) -> ReplanOutcome:
+        """Held (the plan clock ramping down or standing): a splice into the running plan would
+        be solved for a clock that runs on from here, and the arms would get to it later, where
+        the moving obstacle has gone on to. So the way on is a motion from the standstill once
+        the arms stand (``_from_standstill``), or the release when the way clears; meanwhile
+        the hold goes on, for at most ``MAX_HOLD_S`` (then the synchronized stop)."""
+        held_s = time.monotonic() - self._held_since
+        if held_s > MAX_HOLD_S:
+            return self._stop(f"{what}: held {held_s:.1f} s, the way ahead still blocked", None)
+        outcome = self._from_standstill(world, running, what)
+        if outcome is not None:
+            return outcome
+        return ReplanOutcome("held", f"{what}; every arm holds on its path"
+                                     f"{f' ({self._standstill_failure})' if self._standstill_failure else ''}")
 
     def from_standstill(self, what: str) -> ReplanOutcome | None:
         """``_from_standstill`` in the world as it is now, for whoever holds the arms (the online
@@ -404,8 +417,8 @@ class Replanner:
 
     def _window(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
         """The running plan from ``now_knot`` over the prediction window (or to its end with
-        static obstacles only: they stay where they are) checked in ``world`` (with moving
-        obstacles: at ``WINDOW_MARGIN`` more clearance). Later knots are checked again by the
+        static obstacles only: they stay where they are) checked in ``world`` (the moving
+        obstacles at ``WINDOW_MARGIN`` more clearance). Later knots are checked again by the
         next checks, against where the obstacles can be then."""
         moving = self._moving()
         end, margin = running.steps, 0.0
@@ -422,20 +435,31 @@ class Replanner:
                 return at_goal
         return report
 
+    def _clear_ahead(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
+        """``_window``, and then the rest of the running plan against where the moving spheres
+        are predicted to go (at the clearance): a conflict seen seconds ahead is re-solved while
+        the game still has room to go around, not when it has come into the window. (Only the
+        window's verdict holds or stops arms: a far prediction is not yet a danger. Moving boxes
+        and cylinders: the window only, a re-solve keeps clear of their sweep over it.)"""
+        near = self._window(running, world, plan_time, now_knot)
+        end = now_knot + max(1, math.ceil(self.prediction_s / running.dt))
+        spheres = tuple(o for o in world.obstacles if o.moves and o.type == "sphere")
+        if not near.collision_free or not spheres or end >= running.steps:
+            return near
+        return ahead_report(running, dataclasses.replace(world, obstacles=spheres, warnings=()), plan_time,
+                            end, running.steps, models=self.models, moving_only=True)
+
     def _stop(self, why: str, knot: int | None, running: Plan | None = None, world: Problem | None = None,
               now_knot: int = 0) -> ReplanOutcome:
         """Hold every arm on its path (the plan clock paused: resumable) when a moving obstacle is
         in the way and what the arms cover while the clock ramps down is clear, for at most
-        ``MAX_HOLD_S``; else the synchronized stop (the execution ends)."""
-        moving = self._moving()
-        if moving and running is not None:
-            since = self._held_since if self._held_since is not None else time.monotonic()
+        ``MAX_HOLD_S`` (``_while_held``); else the synchronized stop (the execution ends)."""
+        if self._moving() and running is not None and self._held_since is None:
             brake = ahead_report(running, world, self._plan_time, now_knot,
                                  min(running.steps, now_knot + HOLD_KNOTS), models=self.models)
-            if brake.collision_free and time.monotonic() - since <= MAX_HOLD_S:
-                if self._held_since is None:
-                    self._held_since = since
-                    self.executor.hold(f"moving obstacle ahead: {why}")
+            if brake.collision_free:
+                self._held_since = time.monotonic()
+                self.executor.hold(f"moving obstacle ahead: {why}")
                 return ReplanOutcome("held", f"{why}; every arm holds on its path", knot)
         self.executor.cancel(f"world update: {why}")
         return ReplanOutcome("stopped", why, knot)
