@@ -149,10 +149,10 @@ def tail_problem(running: Plan, world: Problem, knot: int,
 
 def _after_the_goals_are_clear(arms, world: Problem, cell: CellCollision, steps: int, need: float) -> int:
     """The first horizon (steps, >= ``steps``) such that the goals stay ``need`` (m) from the
-    moving spheres from ``GOAL_LEAD_S`` before it (the final approach) to ``GOAL_DWELL_S`` after: a sphere passing through where an arm is to stop is waited for
-    (the game keeps the arm out of its way meanwhile) rather than no re-solve at all. ``steps``
-    when they are clear already, or when none is within ``GOAL_WAIT_S`` (then the goal check
-    says why)."""
+    moving spheres from ``GOAL_LEAD_S`` before it (the final approach) to ``GOAL_DWELL_S``
+    after: a sphere passing through where an arm is to stop is waited for (the game keeps the
+    arm out of its way meanwhile) rather than no re-solve at all. ``steps`` when they are clear
+    already, or when none is within ``GOAL_WAIT_S`` (then the goal check says why)."""
     dt = world.dt
     step = dt / 2  # the goal checked every half step
     lead = int(round(GOAL_LEAD_S / step))
