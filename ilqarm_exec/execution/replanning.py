@@ -71,6 +71,7 @@ FIRST_SOLVE_GUESS_S = 0.25  # s: the expected solve + preparation time before an
 # (a re-solve takes 10-40 ms and its stream 30-35 ms on a quiet machine; with the control loop,
 # the simulated cell and the recorder on the same two cores a first one was seen at 116 + ~40 ms,
 # late for 0.15 s: the running plan went on, unspliced)
+EXPECTED_MARGIN = 1.25  # the slowest recent re-solve times this is what the next one is expected to take
 SPLICE_WAIT_S = 1.0  # s: how long to wait for the loop to take an offered splice
 PREDICTION_S = 0.6  # s: moving obstacles are kept clear of where they can be within this
 # m: the window is judged with this much more clearance from moving obstacles, so that one coming
@@ -193,7 +194,9 @@ class Replanner:
             return outcome
 
     def expected_s(self) -> float:
-        return max(self.recent_s[-5:]) if self.recent_s else FIRST_SOLVE_GUESS_S
+        """The time a re-solve and its stream are expected to take: the slowest of the last
+        five, with ``EXPECTED_MARGIN`` (a splice late by milliseconds is lost)."""
+        return EXPECTED_MARGIN * max(self.recent_s[-5:]) if self.recent_s else FIRST_SOLVE_GUESS_S
 
     def _event(self, kind: str, detail: str) -> None:
         self.executor.record_event(kind, detail)  # into the result and the recording
@@ -263,8 +266,12 @@ class Replanner:
             return self._while_held(world, running, what)
         ahead = ahead_report(running, world, plan_time, now_knot, knot, models=self.models)
         if not ahead.collision_free:
-            return self._stop(f"the running plan is unsafe before any splice could take over: "
-                              f"{'; '.join(ahead.issues) or 'collision'}", knot, running, world, now_knot)
+            why = (f"the running plan is unsafe before any splice could take over: "
+                   f"{'; '.join(ahead.issues) or 'collision'}")
+            going_on = self._going_on_is_safer(running, world, now_knot, knot, ahead)
+            if going_on is None:
+                return self._stop(why, knot, running, world, now_knot)
+            self._event("resolve", f"{why}; going on, re-solving: {going_on}")
         prepared, rejected = None, None
         for stretch in STRETCHES:  # a tail over the jerk limit is solved again, slower
             options = dataclasses.replace(self.options, stretch=stretch)
@@ -415,16 +422,19 @@ class Replanner:
             self.executor.record_spliced_plan(prepared.plan)
         return prepared.verdict
 
-    def _window(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
+    def _window(self, running: Plan, world: Problem, plan_time: float, now_knot: int,
+                margin: float = WINDOW_MARGIN):
         """The running plan from ``now_knot`` over the prediction window (or to its end with
         static obstacles only: they stay where they are) checked in ``world`` (the moving
-        obstacles at ``WINDOW_MARGIN`` more clearance). Later knots are checked again by the
-        next checks, against where the obstacles can be then."""
+        obstacles at ``margin`` more clearance: ``WINDOW_MARGIN`` to act early, 0 to judge
+        whether the plan is unsafe). Later knots are checked again by the next checks, against
+        where the obstacles can be then."""
         moving = self._moving()
-        end, margin = running.steps, 0.0
+        end = running.steps
         if moving:
             end = min(end, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
-            margin = WINDOW_MARGIN
+        else:
+            margin = 0.0
         standing = self.prediction_s if self._held_since is not None and moving else None
         report = ahead_report(running, world, plan_time, now_knot, end, margin, standing_s=standing,
                               models=self.models)
@@ -448,6 +458,26 @@ class Replanner:
             return near
         return ahead_report(running, dataclasses.replace(world, obstacles=spheres, warnings=()), plan_time,
                             end, running.steps, models=self.models, moving_only=True)
+
+    def _going_on_is_safer(self, running: Plan, world: Problem, now_knot: int, end_knot: int,
+                           ahead) -> str | None:
+        """When only moving obstacles make the running plan unsafe up to ``end_knot``: whether
+        going on along it keeps the arms farther from them than holding would (the arms stand
+        where the clock ramps them down, and a moving obstacle does not stop for them: a plan
+        solved around it and a few millimetres short of the clearance is safer than arms
+        standing in its way). A description of both distances when going on is, else None."""
+        if not self._moving() or any(not i.startswith("moving obstacle") for i in ahead.issues):
+            return None
+        moving = dataclasses.replace(world, obstacles=tuple(o for o in world.obstacles if o.moves), warnings=())
+        go = ahead_report(running, moving, self._plan_time, now_knot, end_knot, models=self.models,
+                          moving_only=True).min_distance
+        last = min(running.steps, now_knot + HOLD_KNOTS)
+        hold = min(ahead_report(running, moving, self._plan_time, k, k + 1, standing_s=self.prediction_s + 0.5,
+                                models=self.models, moving_only=True).min_distance
+                   for k in range(now_knot, last))
+        if go > 0.0 and go >= hold:
+            return f"{go * 1e3:.1f} mm from it going on, {hold * 1e3:.1f} mm holding"
+        return None
 
     def _stop(self, why: str, knot: int | None, running: Plan | None = None, world: Problem | None = None,
               now_knot: int = 0) -> ReplanOutcome:
@@ -475,8 +505,16 @@ class Replanner:
                         verdict: str = "kept") -> ReplanOutcome:
         """No splice: keep the running plan if what remains of it is clear in the new world,
         else stop every arm."""
-        rest = self._window(running, world, self._plan_time, now_knot) if now_knot < running.steps else None
+        # unsafe is closer than the clearance: a plan that only comes within the margin goes on
+        # (holding it would stand the arms where the obstacle is coming, off the way the plan avoids it by)
+        rest = self._window(running, world, self._plan_time, now_knot, margin=0.0) \
+            if now_knot < running.steps else None
         if rest is not None and not rest.collision_free:
+            end = min(running.steps, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
+            going_on = self._going_on_is_safer(running, world, now_knot, end, rest)
+            if going_on is not None:
+                return ReplanOutcome(verdict, f"{why}; the running plan continues, closer than the clearance "
+                                              f"to a moving obstacle: {going_on}", knot, solve_s, resolve=info or {})
             outcome = self._stop(f"{why}, and the running plan is unsafe in the new world: "
                                  f"{'; '.join(rest.issues) or 'collision'}", knot, running, world, now_knot)
             outcome.solve_time_s, outcome.resolve = solve_s, info or {}
