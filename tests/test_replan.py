@@ -294,6 +294,31 @@ def test_ahead_reports_margin_is_for_moving_obstacles_alone(running, cross):
     assert ahead_report(running, static_world, 0.0, 0, running.steps, moving_only=True).issues == []
 
 
+def test_ahead_report_looks_from_where_the_arms_are_not_where_they_were(running, cross):
+    """Checked at plan time late in a step, the moments of that step the arms have already
+    passed are not checked against where a moving obstacle is now: a sphere where a1's wrist was
+    at the step's knot (a1 swinging its shoulder pan at 5 rad/s through that step, long gone)
+    is no issue; looked at from that knot's time it is."""
+    from planner.collision import CellCollision
+    from planner.replan import ahead_report
+
+    k, w = 20, 5.0
+    q, qd, qdd = running.q.copy(), running.qd.copy(), running.qdd.copy()
+    qd[k, 1], qdd[k, 1] = 0.0, 0.0
+    qd[k, 1, 0] = w  # a1 at constant speed through step k
+    q[k + 1, 1] = q[k, 1] + qd[k, 1] * cross.dt
+    swinging = dataclasses.replace(running, q=q, qd=qd, qdd=qdd)
+    wrist = CellCollision(cross).frames(q[k][None]).poses[0][1, 6, :3, 3]  # (its flange)
+    tau = 0.95 * cross.dt
+    q_now = q[k] + qd[k] * tau
+    ball = Obstacle("sphere", wrist, radius=0.005, id="b", velocity=np.array([0.0, 0.0, 1e-4]))
+    bare = CellCollision(dataclasses.replace(cross, obstacles=()))
+    assert bare.sphere_distances(q_now[None], wrist[None], 0.005)[0] > 2 * cross.clearance  # a1 has left it
+    world = dataclasses.replace(cross, obstacles=(ball,))
+    assert ahead_report(swinging, world, (k + 0.95) * cross.dt, k, k + 1, moving_only=True).collision_free
+    assert not ahead_report(swinging, world, k * cross.dt, k, k + 1, moving_only=True).collision_free
+
+
 def test_a_tail_waits_for_a_moving_sphere_passing_through_a_goal(running, cross):
     """A sphere that crosses a1's goal just when the tail would end there: the tail's horizon
     grows until the goal stays clear for the dwell after it (rather than no re-solve: the goal

@@ -125,6 +125,41 @@ def test_a_moving_sphere_seen_seconds_ahead_is_gone_around_at_once(sim_cell, cro
         assert np.max(np.abs(np.array(observer.states[arm][-1][1]) - problem.arms[i].goal)) <= 0.01
 
 
+def test_going_on_or_holding_whichever_keeps_the_arms_farther_from_a_moving_sphere(sim_cell, cross_and_plan,
+                                                                                    worker):
+    """A moving sphere that makes the running plan unsafe: holding stands the arms where the
+    clock ramps them down, and the sphere does not stop for them. One coming after a1's flange
+    from behind, faster than it moves: going on keeps a1 ahead of it, holding lets it run in
+    (the replanner says going on is safer, with both distances). One falling through a1's way
+    1.2 s ahead when a1 gets there: holding short of it is safer (None: hold or stop as before)."""
+    from planner.problem import Obstacle
+    from planner.replan import ahead_report
+
+    problem, plan = cross_and_plan
+    executor = Executor(sim_cell[1], problem.robot.limits, ExecutorConfig())
+    k_now = 20
+    plan_time = k_now * plan.dt
+    flange = CellCollision(problem).frames(plan.q).poses[:, 1, 6, :3, 3]
+    way = (flange[k_now + 1] - flange[k_now]) / np.linalg.norm(flange[k_now + 1] - flange[k_now])
+    chasing = Obstacle("sphere", flange[k_now] - 0.13 * way, radius=0.03, id="s", velocity=0.2 * way)
+    fall = np.array([0.0, 0.0, -0.3])
+    crossing = Obstacle("sphere", flange[k_now + 12] - fall * 1.2, radius=0.03, id="s", velocity=fall)
+    for sphere, safer_to_go_on in ((chasing, True), (crossing, False)):
+        world = dataclasses.replace(problem, obstacles=(sphere,))
+        replanner = Replanner(executor, world, problem.robot.limits, 500.0, worker=worker)
+        try:
+            replanner._plan_time = plan_time
+            report = ahead_report(plan, world, plan_time, k_now, k_now + 13)
+            said = replanner._going_on_is_safer(plan, world, k_now, k_now + 13, report)
+        finally:
+            replanner.close()
+        assert (said is not None) == safer_to_go_on, said
+        if safer_to_go_on:
+            assert "mm from it going on" in said and "mm holding" in said
+        else:
+            assert not report.collision_free  # (unsafe going on: what makes holding the answer)
+
+
 def test_a_bad_update_changes_nothing(sim_cell, cross_and_plan, worker):
     problem, plan = cross_and_plan
     result, outcomes, _ = run_with_updates(sim_cell[1], problem, plan,
