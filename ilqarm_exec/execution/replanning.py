@@ -53,6 +53,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from planner.cell_models import CellModels
 from planner.fields import ProblemError
 from planner.plan import Plan
@@ -77,6 +79,8 @@ PREDICTION_S = 0.6  # s: moving obstacles are kept clear of where they can be wi
 # m: the window is judged with this much more clearance from moving obstacles, so that one coming
 # closer is acted on (re-solve, hold) while the plan just ahead is still clear
 WINDOW_MARGIN = 0.04
+FAR_SUBSTEPS = 2  # moments per step the rest of the plan is looked at (a trigger for re-solves, not a verdict)
+FAR_PATH_TOLERANCE = 0.002  # m (m/s): a sphere this close to the path last found clear is on that path
 ONLINE_PERIOD_S = 0.1  # s between two online checks (10 Hz)
 HOLD_KNOTS = 3  # the plan the arms still cover while a hold ramps the clock down (0.3 s at dt 0.1)
 MAX_HOLD_S = 30.0  # s: a hold longer than this becomes the synchronized stop
@@ -135,6 +139,7 @@ class Replanner:
         self._plan_time = 0.0  # of the step being acted on
         self._held_since: float | None = None  # monotonic time the arms were held (moving obstacle)
         self._standstill_failure = ""  # why the last motion from a standstill was not found
+        self._far_clear: tuple | None = None  # (plan, monotonic time, sphere paths) last found clear far ahead
 
     def _moving(self) -> bool:
         """Some obstacle of the world moves (then the checks follow it in time)."""
@@ -456,8 +461,21 @@ class Replanner:
         spheres = tuple(o for o in world.obstacles if o.moves and o.type == "sphere")
         if not near.collision_free or not spheres or end >= running.steps:
             return near
-        return ahead_report(running, dataclasses.replace(world, obstacles=spheres, warnings=()), plan_time,
-                            end, running.steps, models=self.models, moving_only=True)
+        # The same plan against the same predicted paths, found clear before: clear (it looked
+        # from an earlier moment on). Updates of a sphere on its predicted path come 10-30 times
+        # a second, and the look costs milliseconds of this process's GIL, the control loop's.
+        now = time.monotonic()
+        paths = np.array([np.concatenate([o.center, o.velocity, [o.radius]]) for o in spheres])
+        last = self._far_clear
+        if last is not None and last[0] is running and last[2].shape == paths.shape:
+            predicted = last[2].copy()
+            predicted[:, :3] += predicted[:, 3:6] * (now - last[1])
+            if np.max(np.abs(predicted - paths)) <= FAR_PATH_TOLERANCE:
+                return near
+        far = ahead_report(running, dataclasses.replace(world, obstacles=spheres, warnings=()), plan_time,
+                           end, running.steps, substeps=FAR_SUBSTEPS, models=self.models, moving_only=True)
+        self._far_clear = (running, now, paths) if far.collision_free else None
+        return far
 
     def _going_on_is_safer(self, running: Plan, world: Problem, now_knot: int, end_knot: int,
                            ahead) -> str | None:
