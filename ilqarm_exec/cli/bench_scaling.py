@@ -56,6 +56,7 @@ class Tap:
         self.states: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = {a: [] for a in self.arm_names}
         self.first_fault: dict[str, int] = {}
         self.fault_codes: dict[str, str] = {}  # the first fault's code per arm
+        self._was_ok: dict[str, bool] = {}  # a report without a fault came from the arm
         self.commands: list[tuple[int, np.ndarray]] = []
         self.started = threading.Event()
         self.started_ns = 0  # when the executor's start event came
@@ -71,9 +72,12 @@ class Tap:
     def on_state(self, report, recv_ns) -> None:
         if report.arm in self.states:
             self.states[report.arm].append((recv_ns, np.array(report.q), np.array(report.qd)))
-            if getattr(report.status, "name", "") == "FAULT":
+            faulted = getattr(report.status, "name", "") == "FAULT"
+            # a fault that comes in this run (not one an earlier run left, until it is reset)
+            if faulted and self._was_ok.get(report.arm, False):
                 self.first_fault.setdefault(report.arm, recv_ns)
                 self.fault_codes.setdefault(report.arm, getattr(report.fault, "name", str(report.fault)))
+            self._was_ok[report.arm] = self._was_ok.get(report.arm, False) or not faulted
 
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         """(times ns (M,), configurations (M, arms, 6)): at every report of the first arm, the

@@ -74,6 +74,8 @@ FIRST_SOLVE_GUESS_S = 0.25  # s: the expected solve + preparation time before an
 # the simulated cell and the recorder on the same two cores a first one was seen at 116 + ~40 ms,
 # late for 0.15 s: the running plan went on, unspliced)
 EXPECTED_MARGIN = 1.25  # the slowest recent re-solve times this is what the next one is expected to take
+PREPARE_GUESS_S = 0.05  # s: a tail's stream takes about this long to prepare after its solve
+MIN_SOLVE_S = 0.05  # s: a re-solve gets at least this long
 SPLICE_WAIT_S = 1.0  # s: how long to wait for the loop to take an offered splice
 PREDICTION_S = 0.6  # s: moving obstacles are kept clear of where they can be within this
 # m: the window is judged with this much more clearance from moving obstacles, so that one coming
@@ -279,7 +281,13 @@ class Replanner:
             self._event("resolve", f"{why}; going on, re-solving: {going_on}")
         prepared, rejected = None, None
         for stretch in STRETCHES:  # a tail over the jerk limit is solved again, slower
-            options = dataclasses.replace(self.options, stretch=stretch)
+            # no longer than there is time for before the splice knot: a later result is no use
+            # (and meanwhile no check and no update is looked at: a slow machine must not blind
+            # the replanner for seconds while an obstacle comes)
+            left = (knot - 1) * running.dt - self.executor.progress()[2] - PREPARE_GUESS_S
+            planner = dataclasses.replace(self.options.planner, time_limit=min(
+                self.options.planner.time_limit, max(MIN_SOLVE_S, left)))
+            options = dataclasses.replace(self.options, stretch=stretch, planner=planner)
             try:
                 # the tail starts at the splice knot: moving spheres where they will be then (the
                 # game follows them in time), moving boxes / cylinders swept over the window
