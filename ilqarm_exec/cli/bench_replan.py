@@ -242,7 +242,7 @@ def _print_run(scenario: str, r: dict, clearance: float, verbose: bool = False, 
     close = min(r.get("sphere_mm", np.inf), r.get("inter_arm_mm", np.inf)) < clearance * 1e3
     if verbose and (r["stopped"] or close or r["outcome"] != "succeeded"):
         for t_ns, kind, detail in r["events"]:
-            if not (kind == "resolve" and detail.startswith("kept")):  # (the many "kept" are not what happened)
+            if not (kind == "resolve" and detail.startswith("kept: the running plan clears")):  # (the many no-ops)
                 print(f"    {(t_ns - start_ns) * 1e-9:7.3f} s {kind}: {detail[:300]}")
 
 

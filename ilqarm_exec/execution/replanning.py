@@ -86,6 +86,8 @@ FAR_PATH_TOLERANCE = 0.002  # m (m/s): a sphere this close to the path last foun
 ONLINE_PERIOD_S = 0.1  # s between two online checks (10 Hz)
 HOLD_KNOTS = 3  # the plan the arms still cover while a hold ramps the clock down (0.3 s at dt 0.1)
 MAX_HOLD_S = 30.0  # s: a hold longer than this becomes the synchronized stop
+STANDSTILL_SOLVE_S = 0.5  # s: a motion from a standstill is looked for this long at a time
+HOLD_LOOK_S = 2.0  # s: held arms stand this long at least (a moving obstacle is weighed against that)
 STANDSTILL_KNOT = 2  # a motion from a standstill: its tail starts at this knot of a standing plan
 START_WAIT_S = 2.0  # s: an update that comes while the motion is being started waits this long
 WORKER_WAIT_S = 30.0  # s: an update that comes while the re-solve worker loads its kernels waits this long
@@ -381,7 +383,10 @@ class Replanner:
         tail_world = swept(advanced(world, lead), self.prediction_s, kinds=("box", "cylinder"))
         failure = ""
         for stretch in STRETCHES:  # a tail over the jerk limit is solved again, slower
-            options = dataclasses.replace(self.options, stretch=stretch)
+            # briefly: the checks wait meanwhile, and the next one tries again in the world as it is then
+            planner = dataclasses.replace(self.options.planner,
+                                          time_limit=min(self.options.planner.time_limit, STANDSTILL_SOLVE_S))
+            options = dataclasses.replace(self.options, stretch=stretch, planner=planner)
             try:
                 splice = self.worker.solve(standing, tail_world, STANDSTILL_KNOT, options,
                                            timeout=max(2.0, 4 * options.planner.time_limit))
@@ -498,7 +503,7 @@ class Replanner:
         go = ahead_report(running, moving, self._plan_time, now_knot, end_knot, models=self.models,
                           moving_only=True).min_distance
         last = min(running.steps, now_knot + HOLD_KNOTS)
-        hold = min(ahead_report(running, moving, self._plan_time, k, k + 1, standing_s=self.prediction_s + 0.5,
+        hold = min(ahead_report(running, moving, self._plan_time, k, k + 1, standing_s=HOLD_LOOK_S,
                                 models=self.models, moving_only=True).min_distance
                    for k in range(now_knot, last))
         if go > 0.0 and go >= hold:
