@@ -16,10 +16,13 @@ a test). ``submit(update)``:
 4. checks what the arms will still do before that knot (``planner.replan.ahead_report``, moving
    obstacles followed moment by moment): not clear -> every arm holds on its path (a moving
    obstacle: ``Executor.hold``, the plan clock paused, released when the way is clear) or, when
-   even the braking distance is not clear, stops (``Executor.cancel``). Held arms stand off
-   their plan's knots, where no splice can start: each check then solves the game from where
-   they stand, at rest (``planner.replan.standing_plan``, ``from_standstill``), and the
-   executor takes that motion in place of the hold (``PreparedSplice.restart_s``);
+   even the braking distance is not clear, stops (``Executor.cancel``) -- unless only a moving
+   obstacle makes it unsafe and going on keeps the arms farther from it than standing would
+   (``_going_on_is_safer``: it does not stop for them); then the plan goes on, re-solved. Held
+   arms stand off their plan's knots, where no splice can start: each check then solves the
+   game from where they stand, at rest (``planner.replan.standing_plan``, ``from_standstill``),
+   and the executor takes that motion in place of the hold (``PreparedSplice.restart_s``);
+   nothing else moves them on (``_while_held``);
 5. re-solves in a worker process (``solve_worker.SolveWorker``: the planner's numba kernels
    hold the GIL for milliseconds at a time, which would delay the 500 Hz loop in this
    process), warm-started from the running plan;
