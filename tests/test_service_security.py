@@ -184,7 +184,8 @@ def broken_problem(draw) -> bytes:
     if where in ("dt", "horizon", "arms"):
         raw[where] = value
     elif where in ("start", "goal", "base"):
-        raw["arms"][draw(st.integers(0, 1))][where] = value if not isinstance(value, float) else [value] * 6
+        # (a float becomes five of it: six of -1.0 would be a valid start or goal, and a run of it moves the arms)
+        raw["arms"][draw(st.integers(0, 1))][where] = value if not isinstance(value, float) else [value] * 5
     elif where == "duplicate":
         raw["arms"][1]["name"] = raw["arms"][0]["name"]
     elif where == "extra":
