@@ -164,8 +164,9 @@ def _after_the_goals_are_clear(arms, world: Problem, cell: CellCollision, steps:
         centres = o.center[None] + o.velocity[None] * grid[:, None]
         clear &= cell.sphere_distances(q, centres, o.radius) >= need
     span = lead + int(round(GOAL_DWELL_S / step))
+    per_step = int(round(dt / step))
     for extra in range(0, int(round(GOAL_WAIT_S / dt)) + 1):
-        first = 2 * extra  # grid index of (the horizon steps + extra) - the lead
+        first = per_step * extra  # grid index of (the horizon steps + extra) - the lead
         if first + span < len(grid) and clear[first:first + span + 1].all():
             return steps + extra
     return steps
@@ -303,10 +304,10 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
     clearance (they are where the plan was checked against); each moving obstacle (a velocity)
     where it will be at each checked moment (the knots and ``substeps`` points of each step, the
     plan's own constant-acceleration motion, from where the arms are at plan time on), at the
-    clearance plus ``margin`` (what a moving
-    obstacle may come closer by before the next look). ``moving_only``: the moving obstacles
-    alone (the rest was checked before). A plan clock slower than real time only makes the arms arrive
-    later than checked: the obstacle's positions are taken at the plan's time. ``standing_s``:
+    clearance plus ``margin`` (what a moving obstacle may come closer by before the next look).
+    ``moving_only``: the moving obstacles alone (the rest was checked before). A plan clock
+    slower than real time only makes the arms arrive later than checked: the obstacle's
+    positions are taken at the plan's time. ``standing_s``:
     the arms stand still (a held plan clock, or at the end of the plan) somewhere between
     ``from_knot`` and the next knot for that long from when they get there: both knot states
     against every position of the moving obstacles then. ``models``: kept collision models
@@ -324,23 +325,20 @@ def ahead_report(running: Plan, world: Problem, plan_time_s: float, from_knot: i
     if not moving:
         return out
 
-    # the checked moments: knots and sub-steps, on the plan's constant-acceleration motion
-    ks = np.repeat(np.arange(from_knot, to_knot), substeps)
-    frac = np.tile(np.arange(substeps) / substeps, to_knot - from_knot)
-    tau = (frac * running.dt)[:, None, None]
-    q = running.q[ks] + running.qd[ks] * tau + 0.5 * running.qdd[ks] * tau ** 2
-    q = np.concatenate([q, running.q[to_knot][None]])
-    times = np.concatenate([(ks + frac) * running.dt, [to_knot * running.dt]]) - plan_time_s
-    k_now = math.floor(plan_time_s / running.dt + 1e-9)
-    if standing_s is None and from_knot <= k_now < to_knot:
-        # moments the arms have passed are not checked against where the obstacle is now: from
-        # where they are at plan time on
-        tau_now = plan_time_s - k_now * running.dt
-        q_now = running.q[k_now] + running.qd[k_now] * tau_now + 0.5 * running.qdd[k_now] * tau_now ** 2
-        ahead = times > 0
-        q, times = np.concatenate([q_now[None], q[ahead]]), np.concatenate([[0.0], times[ahead]])
-    if standing_s is not None:  # standing: the same configurations at every moment
-        moments = max(0.0, from_knot * running.dt - plan_time_s) + np.linspace(0.0, standing_s, 4 * substeps + 1)
+    dt = running.dt
+    if standing_s is None:
+        # the checked moments: knots and sub-steps on the plan's constant-acceleration motion,
+        # from where the arms are at plan time on (moments they have passed are not checked
+        # against where the obstacle is now)
+        moments = np.append(np.arange(from_knot * substeps, to_knot * substeps) * (dt / substeps), to_knot * dt)
+        if from_knot * dt <= plan_time_s < to_knot * dt:
+            moments = np.concatenate([[plan_time_s], moments[moments > plan_time_s]])
+        k = np.clip(np.floor(moments / dt + 1e-9).astype(int), from_knot, to_knot - 1)
+        tau = (moments - k * dt)[:, None, None]
+        q = running.q[k] + running.qd[k] * tau + 0.5 * running.qdd[k] * tau ** 2
+        times = moments - plan_time_s
+    else:  # standing: the same configurations at every moment
+        moments = max(0.0, from_knot * dt - plan_time_s) + np.linspace(0.0, standing_s, 4 * substeps + 1)
         here = running.q[[from_knot, min(from_knot + 1, running.steps)]]
         q = np.repeat(here, len(moments), axis=0)
         times = np.tile(moments, 2)

@@ -290,16 +290,12 @@ class Replanner:
             # (and meanwhile no check and no update is looked at: a slow machine must not blind
             # the replanner for seconds while an obstacle comes)
             left = (knot - 1) * running.dt - self.executor.progress()[2] - PREPARE_GUESS_S
-            planner = dataclasses.replace(self.options.planner, time_limit=min(
-                self.options.planner.time_limit, max(MIN_SOLVE_S, left)))
-            options = dataclasses.replace(self.options, stretch=stretch, planner=planner)
             try:
                 # the tail starts at the splice knot: moving spheres where they will be then (the
                 # game follows them in time), moving boxes / cylinders swept over the window
                 lead = max(0.0, knot * running.dt - plan_time)
                 tail_world = swept(advanced(world, lead), self.prediction_s, kinds=("box", "cylinder"))
-                splice = self.worker.solve(running, tail_world, knot, options,
-                                           timeout=max(2.0, 4 * options.planner.time_limit))
+                splice = self._solve(running, tail_world, knot, stretch, max(MIN_SOLVE_S, left))
             except ProblemError as exc:
                 if ".goal" in exc.field:  # a goal inside where an obstacle may be: not yet
                     return self._unsafe_or_keep(running, world, now_knot, knot, f"no re-solve: {exc}")
@@ -386,13 +382,8 @@ class Replanner:
         tail_world = swept(advanced(world, lead), self.prediction_s, kinds=("box", "cylinder"))
         failure = ""
         for stretch in STRETCHES:  # a tail over the jerk limit is solved again, slower
-            # briefly: the checks wait meanwhile, and the next one tries again in the world as it is then
-            planner = dataclasses.replace(self.options.planner,
-                                          time_limit=min(self.options.planner.time_limit, STANDSTILL_SOLVE_S))
-            options = dataclasses.replace(self.options, stretch=stretch, planner=planner)
-            try:
-                splice = self.worker.solve(standing, tail_world, STANDSTILL_KNOT, options,
-                                           timeout=max(2.0, 4 * options.planner.time_limit))
+            try:  # briefly: the checks wait meanwhile, and the next one tries again in the world as it is then
+                splice = self._solve(standing, tail_world, STANDSTILL_KNOT, stretch, STANDSTILL_SOLVE_S)
             except (ProblemError, TimeoutError, WorkerError) as exc:
                 failure = f"{type(exc).__name__}: {exc}"
                 break
@@ -424,6 +415,13 @@ class Replanner:
             self._event("resolve", f"no motion from the standstill: {failure}")
         return None
 
+    def _solve(self, running: Plan, tail_world: Problem, knot: int, stretch: float, limit_s: float):
+        """The worker's re-solve from ``running`` at ``knot`` with the tail stretched by
+        ``stretch``, in at most ``limit_s`` (or the options' own time limit, if shorter)."""
+        planner = dataclasses.replace(self.options.planner, time_limit=min(self.options.planner.time_limit, limit_s))
+        options = dataclasses.replace(self.options, stretch=stretch, planner=planner)
+        return self.worker.solve(running, tail_world, knot, options, timeout=max(2.0, 4 * planner.time_limit))
+
     def _prepare(self, splice, knot: int, stretch: float, what: str, running=None) -> PreparedSplice:
         """``prepare_splice`` of a re-solve (PlanRejected / ValueError as there), its detail
         naming the update, the solve and the tail's stretch."""
@@ -451,11 +449,7 @@ class Replanner:
         whether the plan is unsafe). Later knots are checked again by the next checks, against
         where the obstacles can be then."""
         moving = self._moving()
-        end = running.steps
-        if moving:
-            end = min(end, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
-        else:
-            margin = 0.0
+        end = self._window_end(running, now_knot) if moving else running.steps
         standing = self.prediction_s if self._held_since is not None and moving else None
         report = ahead_report(running, world, plan_time, now_knot, end, margin, standing_s=standing,
                               models=self.models)
@@ -466,6 +460,10 @@ class Replanner:
                 return at_goal
         return report
 
+    def _window_end(self, running: Plan, now_knot: int) -> int:
+        """The knot the prediction window ends at (at most the plan's last)."""
+        return min(running.steps, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
+
     def _clear_ahead(self, running: Plan, world: Problem, plan_time: float, now_knot: int):
         """``_window``, and then the rest of the running plan against where the moving spheres
         are predicted to go (at the clearance): a conflict seen seconds ahead is re-solved while
@@ -473,7 +471,7 @@ class Replanner:
         window's verdict holds or stops arms: a far prediction is not yet a danger. Moving boxes
         and cylinders: the window only, a re-solve keeps clear of their sweep over it.)"""
         near = self._window(running, world, plan_time, now_knot)
-        end = now_knot + max(1, math.ceil(self.prediction_s / running.dt))
+        end = self._window_end(running, now_knot)
         spheres = tuple(o for o in world.obstacles if o.moves and o.type == "sphere")
         if not near.collision_free or not spheres or end >= running.steps:
             return near
@@ -544,7 +542,7 @@ class Replanner:
         rest = self._window(running, world, self._plan_time, now_knot, margin=0.0) \
             if now_knot < running.steps else None
         if rest is not None and not rest.collision_free:
-            end = min(running.steps, now_knot + max(1, math.ceil(self.prediction_s / running.dt)))
+            end = self._window_end(running, now_knot)
             going_on = self._going_on_is_safer(running, world, now_knot, end, rest)
             if going_on is not None:
                 return ReplanOutcome(verdict, f"{why}; the running plan continues, closer than the clearance "
