@@ -27,6 +27,7 @@ import coal
 import numpy as np
 
 from .compiled import kernel
+from .fine import FineModel, coal_shape
 from .geometry import capsule_capsule, capsule_pairs, closest_point_segment, floor_and_static
 from .kinematics import Frames, axis_reach_bounds, forward_kinematics, point_rates_at, transform_points
 from .robot import DOF, base_transform
@@ -112,6 +113,7 @@ class CellCollision:
         self.arm_models = models
         self.n_arms = n = problem.n_arms
         self.clearance = problem.clearance  # what the problem's plans must keep
+        self.obstacles = problem.obstacles  # (the moving spheres as placed: ``moving_spheres``)
         self.bases = np.array([base_transform(a.base) for a in problem.arms])
         self.cull_distance = cull_distance
         C = max(len(m.capsules) for m in models)
@@ -183,7 +185,7 @@ class CellCollision:
         others += [("moving", o) for o, obs in enumerate(problem.obstacles)
                    if obs.type == "sphere" and obs.moves]
         self.env_others = others
-        self._coal_geoms = [_coal_shape(o) for o in self.coal_obstacles]
+        self._coal_geoms = [coal_shape(o) for o in self.coal_obstacles]
         self._coal_tfs = [coal.Transform3s(np.eye(3), o.center.astype(float))
                           for o in self.coal_obstacles]
         self._coal_centers = np.array([o.center for o in self.coal_obstacles]).reshape(-1, 3)
@@ -211,6 +213,11 @@ class CellCollision:
         self._mov_v = np.array([o.velocity for o in spheres], float).reshape(-1, 3)
         self._mov_r = np.array([o.radius for o in spheres], float)
         self.env_names = self._fixed_env_names + [f"moving sphere {o.id}".rstrip() for o in spheres]
+
+    @cached_property
+    def fine(self):
+        """The cell's fine model (``planner.fine``: convex pieces of the meshes), when first asked."""
+        return FineModel(self)
 
     @cached_property
     def _capsule_shapes(self) -> list[list[coal.Capsule]]:
@@ -565,6 +572,7 @@ class CellCollision:
         if len(spheres) != len(self.moving_spheres) or not all(o.type == "sphere" and o.moves for o in spheres):
             raise ValueError(f"{len(self.moving_spheres)} moving spheres expected")
         new = copy.copy(self)
+        new.__dict__.pop("fine", None)  # it places the moving spheres of its own cell
         new._place_moving_spheres(spheres)
         return new
 
@@ -620,12 +628,6 @@ def _capsule_world_kernel(poses, joint, p0, p1, w0, w1, mid, moments) -> None:
             moments[i, k, 2] = z0 * o1 - z1 * o0
 
 
-def _coal_shape(obs: Obstacle) -> coal.CollisionGeometry:
-    if obs.type == "box":
-        return coal.Box(*(float(v) for v in obs.size))
-    if obs.type == "cylinder":
-        return coal.Cylinder(float(obs.radius), float(obs.length))
-    return coal.Sphere(float(obs.radius))
 def _points_to_axes(w0: np.ndarray, w1: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closest points (M, N, C, S, 3) on the axes w0-w1 (M, N, C, 3) to the centres (M, S, 3),
     and their distances (M, N, C, S)."""

@@ -1,13 +1,16 @@
 """The last step of loading a problem: its start and goal states against the cell, its
 horizon against the joint limits.
 
-A state that touches or penetrates anything (any capsule pair at distance <= 0) is refused
-with the closest pair named; one that is only closer than the problem's clearance is kept,
+A state that touches or penetrates anything is refused with the closest pair named; one that is
+only closer than the problem's clearance is kept,
 with a warning in ``Problem.warnings`` (the validator lets the plan be that close near it).
 A horizon shorter than the motion's minimum duration at the limits is kept with a warning: the
 pure game cannot meet it, the strategy's plan will be longer (its sampling stage times the path
 at its own duration). Kept apart from ``problem`` so that reading a file does not need the
-collision model.
+collision model. "Touches" and "closer" are the capsules' verdict where they can prove the
+contrary, else the fine model's (``planner.fine``: the meshes' convex pieces): a state the
+capsules put in contact only because a round capsule end bulges past a flat joint cap is
+accepted.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 
 from .collision import CellCollision
 from .fields import ProblemError
+from .fine import refined
 
 GOAL_DWELL_S = 1.0  # s: a moving sphere must not reach an arm's goal this long after the horizon
 
@@ -49,6 +53,8 @@ def check_problem_states(problem: Problem, cell: CellCollision | None = None) ->
     for key, times in (("start", [0.0]), ("goal", goal_times)):
         q = np.array([[getattr(a, key) for a in problem.arms]] * len(times))
         dist = cell.evaluate(q, gradients=False, times=np.asarray(times, float))
+        # what the capsules put inside the clearance, measured again on the meshes' pieces
+        dist = refined(cell.fine, dist, q, problem.clearance, times=np.asarray(times, float))
         per_time = [min((g.d[i].min() for g in (dist.self_, dist.inter, dist.env) if g.d[i].size),
                         default=np.inf) for i in range(len(times))]
         worst = int(np.argmin(per_time))

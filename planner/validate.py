@@ -32,12 +32,14 @@ import numpy as np
 
 from .collision import CellCollision, capsule_world
 from .compiled import kernel
+from .fine import motion_levers, refined
 from .kinematics import chain_reach
 from .problem import Problem
 from .robot import DOF
 
 NEAR_END_RAD = 0.2  # rad (every joint): "near" a start or goal that is inside the clearance
 END_TOLERANCE = 0.001  # m: how much closer than at the end itself the plan may come there
+FINE_MAX_SAMPLES = 512  # per (step, link pair) the fine model is asked to prove
 
 
 COLLISION_ISSUE = "collision at"  # how a collision issue of ``ValidationReport.issues`` starts
@@ -98,6 +100,7 @@ class CellValidator:
         # (exact where it matters: a pair closer than the clearance has a sphere gap below it)
         end_dist = cell.evaluate(ends, gradients=False, exact_below=clearance + 1e-3,
                                  times=np.array([0.0, problem.horizon]))
+        end_dist = refined(cell.fine, end_dist, ends, clearance, times=np.array([0.0, problem.horizon]))
         self._end_d = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
         self.relaxing = any(bool(np.any(d < clearance)) for d in self._end_d.values() if d.size)
 
@@ -170,10 +173,68 @@ class CellValidator:
         """Every pair keeps what it must at every knot (the solver's quick check)."""
         if not self.relaxing:
             return bool(dist.minimum() >= self.clearance)
+        # Near a start or goal the capsules put inside the clearance, what may be kept there is
+        # the fine model's: its entries are measured again (elsewhere the capsules' verdict
+        # stands, so the game goes on until its own model is clear, as the cost wants).
+        thr = {g: self.thresholds(g, pd.d, q) for g, pd in (("self", dist.self_), ("inter", dist.inter),
+                                                            ("env", dist.env)) if pd.d.size}
+        relaxed = {g: np.where(np.asarray(t) < self.clearance, t, -np.inf) for g, t in thr.items()}
+        dist = refined(self.cell.fine, dist, q, relaxed)
         for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
             if pd.d.size and np.any(pd.d < self.thresholds(group, pd.d, q)):
                 return False
         return True
+
+    def _fine_step(self, t: int, pair: tuple, need: float, q: np.ndarray, qd: np.ndarray,
+                   qdd: np.ndarray) -> tuple[bool, float, float]:
+        """Step t of a link pair on the fine model: (proven clear, smallest distance measured,
+        when the first violation is). Samples every piece distance along the step and proves
+        each interval between samples free of contact -- ``(h_i + h_i+1 - delta_i) / 2 >= 0``,
+        delta_i bounding how far any point of the two links can move in it (``motion_levers``
+        times each joint's largest speed in the interval, plus a moving sphere's path) --
+        halving intervals it cannot prove, up to ``FINE_MAX_SAMPLES`` samples."""
+        cell, dt, fine = self.cell, self.problem.dt, self.cell.fine
+        (a, la), other = pair
+        w = np.zeros((self.n, DOF))
+        speed = 0.0
+        if len(other) == 2 and isinstance(other[1], str):  # a link of an arm
+            b, lb = other
+            if b == a:  # a self pair moves only through the joints between its links
+                ja, jb = fine._link_joint[la], fine._link_joint[lb]
+                lo, hi = (la, lb) if ja <= jb else (lb, la)
+                w[a] = motion_levers(fine, a, hi)
+                w[a, :fine._link_joint[lo]] = 0.0
+            else:
+                w[a], w[b] = motion_levers(fine, a, la), motion_levers(fine, b, lb)
+        else:
+            w[a] = motion_levers(fine, a, la)
+            if other[0] == "moving":
+                speed = float(np.linalg.norm(cell.moving_spheres[other[1]].velocity))
+
+        def at(taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            tau = taus[:, None, None]
+            configs = q[t] + qd[t] * tau + 0.5 * qdd[t] * tau * tau
+            poses = cell.frames(configs).poses
+            h = np.array([fine.distance(pair, poses[i], t * dt + taus[i]) for i in range(len(taus))])
+            return h, np.abs(qd[t] + qdd[t] * tau)
+
+        taus = np.linspace(0.0, dt, self.min_substeps + 1)
+        h, v = at(taus)
+        while True:
+            low = float(h.min())
+            if low < need:
+                return False, low, float(t * dt + taus[int(np.argmax(h < need))])
+            delta = ((np.maximum(v[:-1], v[1:]) * w[None]).sum(axis=(1, 2)) + speed) * np.diff(taus)
+            open_ = np.nonzero(h[:-1] + h[1:] - delta < 0.0)[0]
+            if not len(open_):
+                return True, low, -1.0
+            if len(taus) + len(open_) > FINE_MAX_SAMPLES:
+                return False, low, float(t * dt + taus[open_[0]])
+            mid = (taus[open_] + taus[open_ + 1]) / 2
+            hm, vm = at(mid)
+            order = np.argsort(np.concatenate([taus, mid]), kind="stable")
+            taus = np.concatenate([taus, mid])[order]
+            h, v = np.concatenate([h, hm])[order], np.concatenate([v, vm])[order]
 
     @staticmethod
     def _path_lengths(qd: np.ndarray, qdd: np.ndarray, dt: float) -> np.ndarray:
@@ -251,9 +312,13 @@ class CellValidator:
             groups.append(("inter", dist.inter.d, move[:, ia][:, :, ca] + move[:, ib][:, :, cb]))
         thr = {name: self.thresholds(name, d, q) for name, d, _ in groups}
         step_thr = {name: (t if np.isscalar(t) else np.minimum(t[:-1], t[1:])) for name, t in thr.items()}
-        min_d = float(dist.minimum())
+        # Knots the capsules put closer than allowed, measured again on the fine model.
+        knot_d = refined(cell.fine, dist, q, thr, times=np.arange(len(q)) * dt)
+        knot_d = {"self": knot_d.self_.d, "inter": knot_d.inter.d, "env": knot_d.env.d}
+        min_d = float(min((d.min() for d in knot_d.values() if d.size), default=np.inf))
         hit: tuple[float, str, str] | None = None  # (time, description, group)
-        for name, d, _ in groups:  # the earliest knot where a pair is closer than it may be
+        for name, _, _ in groups:  # the earliest knot where a pair is closer than it may be
+            d = knot_d[name]
             if d.size:
                 bad = np.argwhere(d < thr[name])
                 if len(bad) and (hit is None or bad[0][0] * dt < hit[0]):
@@ -280,6 +345,7 @@ class CellValidator:
             frac = np.concatenate([np.arange(1, n) / n for n in n_sub])
             tau_s = (frac * dt)[:, None, None]
             axes = cell.capsule_axes(q[t_idx] + qd[t_idx] * tau_s + 0.5 * qdd[t_idx] * tau_s ** 2)
+            suspects: dict[tuple, tuple] = {}  # (step, group, link pair) -> (need, group, g, k)
             for name, (t, g, k) in flagged.items():
                 if len(t) == 0:
                     continue
@@ -289,16 +355,25 @@ class CellValidator:
                 g_rows, k_rows = np.repeat(g, count), np.repeat(k, count)
                 d = cell.distances_at(axes, name, rows, g_rows, k_rows, times=(t_idx + frac) * dt)
                 samples += len(d)
-                min_d = min(min_d, float(d.min()))
                 st = step_thr[name]
                 need_here = st if np.isscalar(st) else st[t_idx[rows], g_rows, k_rows]
-                bad = np.nonzero(d < need_here)[0]
-                if len(bad):
-                    e = bad[np.argmin(rows[bad])]  # earliest contact of this group
-                    when = (t_idx[rows[e]] + frac[rows[e]]) * dt
-                    if hit is None or when < hit[0]:
-                        where = cell.describe_entry(name, int(g_rows[e]), int(k_rows[e]))
-                        hit = (when, f"{where} (distance {d[e]:.3f} m)", name)
+                bad = d < need_here
+                if np.any(~bad):
+                    min_d = min(min_d, float(d[~bad].min()))
+                # the steps where capsules come too close: per link pair, the fine model's turn
+                for e in np.nonzero(bad)[0]:
+                    key = (int(t_idx[rows[e]]), name, cell.fine.entry_pair(name, int(g_rows[e]), int(k_rows[e])))
+                    need_e = float(need_here if np.isscalar(need_here) else need_here[e])
+                    if key not in suspects or need_e < suspects[key][0]:
+                        suspects[key] = (need_e, name, int(g_rows[e]), int(k_rows[e]))
+            for (t, name, pair), (need_f, _, g, k) in sorted(suspects.items(), key=lambda kv: kv[0][0]):
+                if hit is not None and t * dt >= hit[0]:
+                    break
+                clear, low, when = self._fine_step(t, pair, need_f, q, qd, qdd)
+                min_d = min(min_d, low)
+                if not clear:
+                    where = cell.describe_entry(name, g, k)
+                    hit = (when, f"{where} (distance {low:.3f} m)", name)
         collision_free = hit is None
         group = hit[2] if hit is not None else ""
         if hit is not None:

@@ -249,13 +249,17 @@ def test_node_end_to_end(executor):
         # -- watchdog: a stream that stops without HOLD faults within ~50 ms
         pub1 = ex.pub("a1")
         q1 = np.array(ex.states["a1"].q)
+        sent_ns = []
         for k in range(100):
             pub1.put(JointCommand("a1", k + 1, time.monotonic_ns(), q1).encode())
+            sent_ns.append(time.monotonic_ns())
             time.sleep(0.002)
-        last = time.monotonic_ns()
         wait_for(lambda: "a1" in ex.first_fault_ns, 2, "watchdog fault of a1")
         s = ex.states["a1"]
         assert s.fault == FaultCode.WATCHDOG
+        # Measured from the last command sent before the fault: a test process stalled mid-stream on a
+        # busy machine (a gap > 50 ms) is a real stop of the stream, and the watchdog is right to fire.
+        last = max(t for t in sent_ns if t < ex.first_fault_ns["a1"])
         detect_ms = (ex.first_fault_ns["a1"] - last) / 1e6
         print(f"node: watchdog fault reported {detect_ms:.1f} ms after the last command")
         assert 45 < detect_ms < 150

@@ -188,11 +188,12 @@ def test_clearance_from_the_file_and_overridden(tmp_path):
 
 
 def _close_start_problem():
-    """The two wrists 5 mm apart at the start (inside the default 1 cm clearance), the arms
-    turning away from each other to their goals."""
+    """The two wrists 6 mm apart at the start on UR's meshes (inside the default 1 cm
+    clearance; their capsules overlap by 7 mm: the fine model tells), the arms turning away
+    from each other to their goals."""
     reach = [-1.6, 1.45, -1.4208, -1.5708, 0.0]
     data = problem_dict(tools=("robotiq_2f85", "robotiq_2f85"))
-    data["arms"][0]["start"], data["arms"][1]["start"] = [math.pi] + reach, [math.pi + 0.3] + reach
+    data["arms"][0]["start"], data["arms"][1]["start"] = [math.pi] + reach, [math.pi + 0.26] + reach
     data["arms"][0]["goal"], data["arms"][1]["goal"] = [math.pi - 0.8] + reach, [math.pi + 1.1] + reach
     return data
 

@@ -17,9 +17,12 @@ computes the model's distance (the closest pair of the two links' capsules) and 
 * the gap, meshes minus model: median, p90, p99, max, and the share above 10 mm (separation
   distances: capsules that overlap count as 0, not as their signed overlap);
 * the pairs with the largest gaps;
+* the same for what the planner's verdicts use where the capsules say "closer than allowed":
+  the larger of the capsules' and the fine model's distance (``planner/fine.py``: convex pieces
+  of the meshes), "capsules + pieces";
 
-and what ``load_problem`` does with the states whose meshes are all at least 2 cm apart
-(refused: the model says they touch) and with states whose meshes touch (accepted: must be
+and what ``load_problem`` does (capsules, refined by the pieces) with the states whose meshes
+are all at least 2 cm apart (refused: the model says they touch) and with states whose meshes touch (accepted: must be
 none). (UR's base and the upper arm's shoulder housing are 17 mm apart whatever the joints: that
 pair does not count against "2 cm apart".)
 """
@@ -40,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from planner import cad  # noqa: E402
 from planner.collision import CellCollision  # noqa: E402
+from planner.fine import FineModel, refined  # noqa: E402
 from planner.geometry import capsule_capsule  # noqa: E402
 from planner.kinematics import forward_kinematics, transform_points  # noqa: E402
 from planner.problem import ArmSpec, Problem  # noqa: E402
@@ -64,8 +68,9 @@ def _link_of_capsules(arm) -> dict[str, list[int]]:
 class Judge:
     """Model and mesh distances of the checked link pairs of one cell."""
 
-    def __init__(self, arms, bases: list[np.ndarray]):
-        self.arms = arms  # one ArmModel per arm (with its tool, if any)
+    def __init__(self, arms, bases: list[np.ndarray], fine: FineModel):
+        self.arms = arms
+        self.fine = fine  # one ArmModel per arm (with its tool, if any)
         self.bases = [np.asarray(b, float) for b in bases]
         self.base_T = [_base(b) for b in self.bases]
         meshes = cad.ur5e_link_meshes()
@@ -108,12 +113,13 @@ class Judge:
         p1 = transform_points(T, np.array([c.p1 for c in arm.capsules]))
         return p0, p1, np.array([c.radius for c in arm.capsules])
 
-    def distances(self, qs: list[np.ndarray]) -> list[tuple[str, float, float, str]]:
-        """(group, model, mesh, pair) for every checked pair at one configuration of every arm; the
-        mesh distance is computed only where the model's is below ``NEAR`` (it is a lower bound
-        of the mesh's)."""
+    def distances(self, qs: list[np.ndarray]) -> list[tuple[str, float, float, str, float]]:
+        """(group, model, mesh, pair, capsules + pieces) for every checked pair at one
+        configuration of every arm; the mesh and piece distances are computed only where the
+        model's is below ``NEAR`` (it is a lower bound of both)."""
         axes = [self.capsule_axes(a, q) for a, q in enumerate(qs)]
         poses = [self.mesh.link_poses(a, q) for a, q in enumerate(qs)]
+        fine_poses = self.fine.cell.frames(np.array([qs])).poses[0]
         out = []
         for group, a, la, b, lb in self.pairs:
             p0, p1, r = axes[a]
@@ -128,7 +134,10 @@ class Judge:
                 model = float(capsule_capsule(p0[A], p1[A], r[A], q0[B], q1[B], s[B])[0].min())
                 mesh = (self.mesh.distance(a, la, poses[a][la], b, lb, poses[b][lb])
                         if model < NEAR else np.inf)
-            out.append((group, model, mesh, f"a{a}.{la}-a{b}.{lb}" if lb != "floor" else f"a{a}.{la}-floor"))
+            other = ("floor",) if lb == "floor" else (b, lb)
+            fine = max(model, self.fine.distance(((a, la), other), fine_poses)) if model < NEAR else np.inf
+            out.append((group, model, mesh, f"a{a}.{la}-a{b}.{lb}" if lb != "floor" else f"a{a}.{la}-floor",
+                        fine))
         return out
 
 
@@ -140,12 +149,12 @@ def _base(b: np.ndarray) -> np.ndarray:
 def run(arms, bases, samples: int, seed: int, label: str, free_states: int) -> dict:
     """Tightness over ``samples`` random configurations; refusals over random configurations
     until ``free_states`` of them have meshes >= 2 cm apart (and touching ones are counted)."""
-    judge = Judge(arms, bases)
     rng = np.random.default_rng(seed)
     problem = Problem("gap", 0.1, 0.1, tuple(
         ArmSpec(f"a{k}", b, np.zeros(DOF), np.zeros(DOF), tool=arms[k].tool)
         for k, b in enumerate(bases)), robot=arms[0].bare or arms[0])
     cell = CellCollision(problem)
+    judge = Judge(arms, bases, cell.fine)
     rows, states = [], []
     drawn = 0
     while drawn < samples or sum(m >= FREE for m, _ in states) < free_states:
@@ -154,30 +163,35 @@ def run(arms, bases, samples: int, seed: int, label: str, free_states: int) -> d
         if drawn < samples:
             rows += d
         drawn += 1
-        mesh_min = min(m for (_, _, la, _, lb), (_, _, m, _) in zip(judge.pairs, d)
+        mesh_min = min(m for (_, _, la, _, lb), (_, _, m, _, _) in zip(judge.pairs, d)
                        if frozenset((la, lb)) not in ALWAYS_CLOSE)
-        model_cell = cell.evaluate(np.array([qs]), gradients=False).minimum()
+        # what load_problem refuses: touching on the capsules, and on the pieces where they touch
+        q = np.array([qs])
+        model_cell = refined(cell.fine, cell.evaluate(q, gradients=False), q, 1e-9).minimum()
         states.append((mesh_min, model_cell))
         if drawn > 200 * max(samples, free_states):
             break  # bounded: a cell where free states are that rare
-    groups = sorted({g for g, _, _, _ in rows})
-    report = {"label": label, "arms": len(bases), "samples": samples, "drawn": drawn, "groups": {}}
-    for g in groups + ["all"]:
-        sel = [(mo, me) for gg, mo, me, _ in rows if (gg == g or g == "all") and 0 < me < NEAR]
-        if not sel:
-            continue
-        model, mesh = np.array(sel).T
-        # Separation distances: overlapping capsules are "in contact" (0); their signed overlap
-        # is a penetration measure, not a distance the meshes could be compared with.
-        gap = mesh - np.maximum(model, 0.0)
-        report["groups"][g] = {
-            "pairs": int(len(gap)), "violations": int((gap < -1e-6).sum()),
-            "median_mm": float(np.median(gap) * 1e3), "p90_mm": float(np.percentile(gap, 90) * 1e3),
-            "p99_mm": float(np.percentile(gap, 99) * 1e3), "max_mm": float(gap.max() * 1e3),
-            "over_10mm": float((gap > 0.010).mean())}
-    near = sorted((me - max(mo, 0.0), name, mo, me) for _, mo, me, name in rows if 0 < me < NEAR)
-    report["worst"] = [{"pair": name, "gap_mm": 1e3 * g, "model_mm": 1e3 * mo, "mesh_mm": 1e3 * me}
-                       for g, name, mo, me in near[::-1][:5]]
+    groups = sorted({r[0] for r in rows})
+    report = {"label": label, "arms": len(bases), "samples": samples, "drawn": drawn}
+    for key, col in (("groups", 1), ("groups_fine", 4)):
+        report[key] = {}
+        for g in groups + ["all"]:
+            sel = [(r[col], r[2]) for r in rows if (r[0] == g or g == "all") and 0 < r[2] < NEAR]
+            if not sel:
+                continue
+            model, mesh = np.array(sel).T
+            # Separation distances: overlapping capsules are "in contact" (0); their signed overlap
+            # is a penetration measure, not a distance the meshes could be compared with.
+            gap = mesh - np.maximum(model, 0.0)
+            report[key][g] = {
+                "pairs": int(len(gap)), "violations": int((gap < -1e-6).sum()),
+                "median_mm": float(np.median(gap) * 1e3), "p90_mm": float(np.percentile(gap, 90) * 1e3),
+                "p99_mm": float(np.percentile(gap, 99) * 1e3), "max_mm": float(gap.max() * 1e3),
+                "over_10mm": float((gap > 0.010).mean())}
+        near = sorted((r[2] - max(r[col], 0.0), r[3], r[col], r[2]) for r in rows if 0 < r[2] < NEAR)
+        report["worst" if col == 1 else "worst_fine"] = [
+            {"pair": name, "gap_mm": 1e3 * g, "model_mm": 1e3 * mo, "mesh_mm": 1e3 * me}
+            for g, name, mo, me in near[::-1][:5]]
     mesh_min, model_min = np.array(states).T
     free, touching = mesh_min >= FREE, mesh_min <= 0
     report["states"] = {
@@ -188,12 +202,14 @@ def run(arms, bases, samples: int, seed: int, label: str, free_states: int) -> d
 
 def print_report(rep: dict) -> None:
     print(f"{rep['label']}: {rep['arms']} arm(s), {rep['samples']} random configurations")
-    print("  group   pairs<10cm  violations  gap median   p90    p99    max  (mm)  share>10mm")
-    for g, s in rep["groups"].items():
-        print(f"  {g:6s} {s['pairs']:10d} {s['violations']:11d} {s['median_mm']:10.1f} {s['p90_mm']:6.1f} "
-              f"{s['p99_mm']:6.1f} {s['max_mm']:6.1f}       {100 * s['over_10mm']:5.1f} %")
-    print("  largest gaps: " + "; ".join(f"{w['pair']} {w['gap_mm']:.0f} mm (model {w['model_mm']:.0f}, "
-                                         f"meshes {w['mesh_mm']:.0f})" for w in rep["worst"][:3]))
+    for key, worst, what in (("groups", "worst", "capsules"), ("groups_fine", "worst_fine", "capsules + pieces")):
+        print(f"  {what}")
+        print("  group   pairs<10cm  violations  gap median   p90    p99    max  (mm)  share>10mm")
+        for g, s in rep[key].items():
+            print(f"  {g:6s} {s['pairs']:10d} {s['violations']:11d} {s['median_mm']:10.1f} {s['p90_mm']:6.1f} "
+                  f"{s['p99_mm']:6.1f} {s['max_mm']:6.1f}       {100 * s['over_10mm']:5.1f} %")
+        print("  largest gaps: " + "; ".join(f"{w['pair']} {w['gap_mm']:.0f} mm (model {w['model_mm']:.0f}, "
+                                             f"meshes {w['mesh_mm']:.0f})" for w in rep[worst][:3]))
     st = rep["states"]
     print(f"  of {rep['drawn']} random states, with meshes >= 2 cm apart: {st['free']}, refused as "
           f"touching by the model: {st['free_refused']} "

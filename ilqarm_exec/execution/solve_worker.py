@@ -190,7 +190,8 @@ def main() -> int:
                 warmup.compile_kernels()
                 reply = ("ok", True)
             elif kind == "prepare":
-                session.models.get(args[0])
+                cell = session.models.get(args[0])
+                cell.fine.pieces  # noqa: B018 - the fine model loaded now, not by the first re-solve
                 reply = ("ok", True)
             elif kind == "solve":
                 *solve_args, faults = args
