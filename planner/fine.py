@@ -147,6 +147,7 @@ class FineModel:
         self._identity = coal.Transform3s()
         self._static_shapes = {o: coal_shape(obs) for o, obs in enumerate(cell.obstacles)
                                if not obs.moves}
+        self._arrays: dict[tuple, tuple] = {}
 
     # --- what an entry is -----------------------------------------------------------------
     def entry_pair(self, group: str, g: int, k: int) -> tuple:
@@ -186,36 +187,58 @@ class FineModel:
         pose[:3, 3] = center
         return shape, pose, center, o.bounding_radius()
 
+    def _link(self, arm: int, link: str) -> tuple:
+        """(shapes, poses (P, 4, 4), centres (P, 3), radii (P,)) of a link's pieces, as arrays."""
+        key = (arm, link)
+        if key not in self._arrays:
+            ps = self.pieces[arm][link]
+            self._arrays[key] = ([p.shape for p in ps], np.array([p.pose for p in ps]),
+                                 np.array([p.center for p in ps]), np.array([p.radius for p in ps]))
+        return self._arrays[key]
+
     def _placed(self, arm: int, link: str, poses: np.ndarray):
+        """A link's pieces at the link poses: shapes, world poses (P, 4, 4), centres, radii."""
+        shapes, local, centers, radii = self._link(arm, link)
         T = poses[arm, self._link_joint[link]]
-        for p in self.pieces[arm][link]:
-            W = T @ p.pose
-            yield p, W, T[:3, :3] @ p.center + T[:3, 3]
+        return shapes, T @ local, centers @ T[:3, :3].T + T[:3, 3], radii
 
     def distance(self, pair: tuple, poses: np.ndarray, time: float = 0.0,
                  below: float = np.inf) -> float:
         """The fine distance of a link pair (``entry_pair``) at link poses (N, 7, 4, 4); once
         it is known to be at least ``below``, pieces farther apart are not measured (the
-        result is then ``>= below``, a lower bound of the exact one)."""
+        result is then ``>= below``, a lower bound of the exact one). Piece pairs are measured
+        in the order of their bounding spheres' gap, until that gap exceeds the best distance."""
         (a, la), other = pair
         req, res = self._req, self._res
-        best = np.inf
+        shapes, W, centers, radii = self._placed(a, la, poses)
         if other[0] == "floor":
-            for p, W, _ in self._placed(a, la, poses):
-                res.clear()
-                best = min(best, coal.distance(p.shape, _tf(W), self._floor, self._identity, req, res))
-            return best
-        if other[0] in ("obstacle", "moving"):
-            targets = [self._obstacle(other, time)]
+            bound = centers[:, 2] - radii
+            b_shapes, b_W = [self._floor], [None]
+            pairs = [(i, 0) for i in np.argsort(bound)]
+            bound = bound[:, None]
         else:
-            b, lb = other
-            targets = [(p.shape, W, c, p.radius) for p, W, c in self._placed(b, lb, poses)]
-        for p, W, c in self._placed(a, la, poses):
-            for shape, pose, center, radius in targets:
-                if np.linalg.norm(c - center) - p.radius - radius >= min(best, below):
-                    continue  # cannot be the closest (nor closer than asked)
-                res.clear()
-                best = min(best, coal.distance(p.shape, _tf(W), shape, _tf(pose), req, res))
+            if other[0] in ("obstacle", "moving"):
+                shape, pose, center, radius = self._obstacle(other, time)
+                b_shapes, b_W, b_centers, b_radii = [shape], pose[None], center[None], np.array([radius])
+            else:
+                b_shapes, b_W, b_centers, b_radii = self._placed(other[0], other[1], poses)
+            bound = (np.linalg.norm(centers[:, None] - b_centers[None], axis=2)
+                     - radii[:, None] - b_radii[None])
+            order = np.argsort(bound, axis=None)
+            pairs = zip(*np.unravel_index(order, bound.shape))
+        best = np.inf
+        tfs_a: dict[int, coal.Transform3s] = {}
+        tfs_b: dict[int, coal.Transform3s] = {}
+        for i, j in pairs:
+            if bound[i, j] >= min(best, below):
+                break  # neither this piece pair nor any after it is closer
+            if i not in tfs_a:
+                tfs_a[i] = _tf(W[i])
+            if j not in tfs_b:
+                tfs_b[j] = self._identity if b_W[j] is None else _tf(b_W[j])
+            ta, tb = tfs_a[i], tfs_b[j]
+            res.clear()
+            best = min(best, coal.distance(shapes[i], ta, b_shapes[j], tb, req, res))
         if not np.isfinite(best):  # every piece pair culled
             best = below
         return best

@@ -103,6 +103,7 @@ class CellValidator:
         end_dist = refined(cell.fine, end_dist, ends, clearance, times=np.array([0.0, problem.horizon]))
         self._end_d = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
         self.relaxing = any(bool(np.any(d < clearance)) for d in self._end_d.values() if d.size)
+        self._pairs: dict[tuple, tuple] = {}  # capsule entry -> fine link pair (``_entry_pair``)
 
     # ---------------------------------------------------------------------------------------
     def _joint_motion(self, q: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -185,10 +186,18 @@ class CellValidator:
                 return False
         return True
 
+    def _entry_pair(self, group: str, g: int, k: int) -> tuple:
+        """The fine model's link pair of a capsule entry (``FineModel.entry_pair``), kept."""
+        key = (group, g, k)
+        if key not in self._pairs:
+            self._pairs[key] = self.cell.fine.entry_pair(group, g, k)
+        return self._pairs[key]
+
     def _fine_step(self, t: int, pair: tuple, need: float, q: np.ndarray, qd: np.ndarray,
-                   qdd: np.ndarray) -> tuple[bool, float, float]:
+                   qdd: np.ndarray, first_tau: float) -> tuple[bool, float, float]:
         """Step t of a link pair on the fine model: (proven clear, smallest distance measured,
-        when the first violation is). Samples every piece distance along the step and proves
+        when the first violation is). First at ``first_tau`` (where the capsules are deepest:
+        a real contact is usually confirmed by that one measure), then samples the step and proves
         each interval between samples free of contact -- ``(h_i + h_i+1 - delta_i) / 2 >= 0``,
         delta_i bounding how far any point of the two links can move in it (``motion_levers``
         times each joint's largest speed in the interval, plus a moving sphere's path) --
@@ -218,6 +227,9 @@ class CellValidator:
             h = np.array([fine.distance(pair, poses[i], t * dt + taus[i]) for i in range(len(taus))])
             return h, np.abs(qd[t] + qdd[t] * tau)
 
+        h_first, _ = at(np.array([first_tau]))
+        if h_first[0] < need:
+            return False, float(h_first[0]), float(t * dt + first_tau)
         taus = np.linspace(0.0, dt, self.min_substeps + 1)
         h, v = at(taus)
         while True:
@@ -345,7 +357,8 @@ class CellValidator:
             frac = np.concatenate([np.arange(1, n) / n for n in n_sub])
             tau_s = (frac * dt)[:, None, None]
             axes = cell.capsule_axes(q[t_idx] + qd[t_idx] * tau_s + 0.5 * qdd[t_idx] * tau_s ** 2)
-            suspects: dict[tuple, tuple] = {}  # (step, group, link pair) -> (need, group, g, k)
+            # (step, group, link pair) -> (need, group, g, k, deepest capsule d, its time in the step)
+            suspects: dict[tuple, tuple] = {}
             for name, (t, g, k) in flagged.items():
                 if len(t) == 0:
                     continue
@@ -361,19 +374,36 @@ class CellValidator:
                 if np.any(~bad):
                     min_d = min(min_d, float(d[~bad].min()))
                 # the steps where capsules come too close: per link pair, the fine model's turn
-                for e in np.nonzero(bad)[0]:
-                    key = (int(t_idx[rows[e]]), name, cell.fine.entry_pair(name, int(g_rows[e]), int(k_rows[e])))
-                    need_e = float(need_here if np.isscalar(need_here) else need_here[e])
-                    if key not in suspects or need_e < suspects[key][0]:
-                        suspects[key] = (need_e, name, int(g_rows[e]), int(k_rows[e]))
-            for (t, name, pair), (need_f, _, g, k) in sorted(suspects.items(), key=lambda kv: kv[0][0]):
+                bad_at = np.nonzero(bad)[0]
+                if not len(bad_at):
+                    continue
+                need_bad = np.broadcast_to(need_here, d.shape)[bad_at]
+                entry = np.stack([t_idx[rows[bad_at]], g_rows[bad_at], k_rows[bad_at]], axis=1)
+                order = np.lexsort((d[bad_at], entry[:, 2], entry[:, 1], entry[:, 0]))
+                first = np.ones(len(order), dtype=bool)  # the deepest sample of each (step, entry)
+                first[1:] = np.any(entry[order[1:]] != entry[order[:-1]], axis=1)
+                for e in order[first]:
+                    ts, g_e, k_e = (int(x) for x in entry[e])
+                    key = (ts, name, self._entry_pair(name, g_e, k_e))
+                    depth, tau = float(d[bad_at[e]]), float(frac[rows[bad_at[e]]] * dt)
+                    old = suspects.get(key)
+                    need_e = float(need_bad[e]) if old is None else min(float(need_bad[e]), old[0])
+                    if old is None or depth < old[4]:
+                        suspects[key] = (need_e, name, g_e, k_e, depth, tau)
+                    else:
+                        suspects[key] = (need_e, *old[1:])
+            # Earliest step first, and in a step the deepest capsule contact first (the likeliest
+            # real one); the first contact the pieces confirm ends the search (the plan is invalid).
+            for (t, name, pair), (need_f, _, g, k, _, tau) in sorted(suspects.items(),
+                                                                     key=lambda kv: (kv[0][0], kv[1][4])):
                 if hit is not None and t * dt >= hit[0]:
                     break
-                clear, low, when = self._fine_step(t, pair, need_f, q, qd, qdd)
+                clear, low, when = self._fine_step(t, pair, need_f, q, qd, qdd, tau)
                 min_d = min(min_d, low)
                 if not clear:
                     where = cell.describe_entry(name, g, k)
                     hit = (when, f"{where} (distance {low:.3f} m)", name)
+                    break
         collision_free = hit is None
         group = hit[2] if hit is not None else ""
         if hit is not None:
