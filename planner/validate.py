@@ -100,6 +100,10 @@ class CellValidator:
         # (exact where it matters: a pair closer than the clearance has a sphere gap below it)
         end_dist = cell.evaluate(ends, gradients=False, exact_below=clearance + 1e-3,
                                  times=np.array([0.0, problem.horizon]))
+        self._end_capsules = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
+        # where the capsules are inside the clearance at an end, the game's knots are judged on
+        # the fine model near that end (``knots_clear``): the end itself cannot move away
+        self.near_fine_ends = any(bool(np.any(d < clearance)) for d in self._end_capsules.values() if d.size)
         end_dist = refined(cell.fine, end_dist, ends, clearance, times=np.array([0.0, problem.horizon]))
         self._end_d = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
         self.relaxing = any(bool(np.any(d < clearance)) for d in self._end_d.values() if d.size)
@@ -130,12 +134,17 @@ class CellValidator:
             return [tuple(int(x) for x in p) for p in self.cell.arm_pairs]
         return [(a,) for a in range(self.n)]
 
-    def thresholds(self, group: str, d: np.ndarray, q: np.ndarray) -> np.ndarray | float:
+    def thresholds(self, group: str, d: np.ndarray, q: np.ndarray,
+                   end_distances: dict[str, np.ndarray] | None = None) -> np.ndarray | float:
         """What each entry (knot, g, k) of a group must keep: the clearance, or near a start
-        or goal that is inside it, that end's own distance (see the module doc)."""
+        or goal that is inside it, that end's own distance (see the module doc). The ends'
+        distances are the fine model's where the capsules could not tell (``end_distances``:
+        others, e.g. the capsules' own)."""
         c = self.clearance
-        end_d = self._end_d[group]
-        if not self.relaxing or not end_d.size or not np.any(end_d < c):
+        if end_distances is None and not self.relaxing:
+            return c
+        end_d = (self._end_d if end_distances is None else end_distances)[group]
+        if not end_d.size or not np.any(end_d < c):
             return c
         thr = np.full(d.shape, c)
         arms = self._arms_of(group)
@@ -172,15 +181,17 @@ class CellValidator:
 
     def knots_clear(self, dist, q: np.ndarray) -> bool:
         """Every pair keeps what it must at every knot (the solver's quick check)."""
-        if not self.relaxing:
+        if not self.near_fine_ends:
             return bool(dist.minimum() >= self.clearance)
-        # Near a start or goal the capsules put inside the clearance, what may be kept there is
-        # the fine model's: its entries are measured again (elsewhere the capsules' verdict
-        # stands, so the game goes on until its own model is clear, as the cost wants).
-        thr = {g: self.thresholds(g, pd.d, q) for g, pd in (("self", dist.self_), ("inter", dist.inter),
-                                                            ("env", dist.env)) if pd.d.size}
-        relaxed = {g: np.where(np.asarray(t) < self.clearance, t, -np.inf) for g, t in thr.items()}
-        dist = refined(self.cell.fine, dist, q, relaxed)
+        # Near a start or goal the capsules put inside the clearance, the knots are judged on
+        # the fine model (the end cannot move away; what may be kept there is the fine
+        # model's); elsewhere the capsules' verdict stands, so the game goes on until its own
+        # model is clear, as the cost wants.
+        groups = [(g, pd.d) for g, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env))
+                  if pd.d.size]
+        zone = {g: np.where(np.asarray(self.thresholds(g, d, q, self._end_capsules)) < self.clearance,
+                            self.clearance, -np.inf) for g, d in groups}
+        dist = refined(self.cell.fine, dist, q, zone)
         for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
             if pd.d.size and np.any(pd.d < self.thresholds(group, pd.d, q)):
                 return False

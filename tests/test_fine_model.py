@@ -176,3 +176,27 @@ def test_the_validator_still_finds_a_contact_of_the_pieces_between_clear_knots()
     assert report.collision_group == "self"
     assert any("self-collision" in i for i in report.issues), report.issues
     assert report.min_distance < 0  # the pieces' contact, not a capsule verdict inside the clearance
+
+
+def test_the_game_ends_at_a_start_the_capsules_put_inside_the_clearance():
+    """The start cannot move away from its capsules' 8 mm: near it the game's own iteration test
+    reads the pieces, so a clear straight motion ends the game at once (on the capsules alone it
+    would iterate to its limit)."""
+    from planner.solver import plan as game
+
+    goal = np.array([1.2, -1.8, 1.6, -1.2, 1.5, 0.5])
+    result = game(_one_arm(FOLDED, goal, horizon=5.0))
+    assert result.success and result.converged, result.message
+    assert result.iterations <= 5
+
+
+def test_the_scenario_generator_draws_states_clear_on_the_pieces():
+    """A state 8 mm apart on the capsules and 23 mm on the pieces is clear by the generator's
+    2 cm, as load_problem judges it; one with the pieces in contact is not."""
+    from planner.scenarios import clear_states
+
+    cell = CellCollision(_one_arm(FOLDED, FOLDED))
+    touching = FOLDED + [0, 0, 0.15, 0, 0, 0]  # the elbow folded on: the pieces meet
+    q = np.array([FOLDED, touching])[:, None]
+    assert cell.evaluate(q[:1], gradients=False).minimum() < 0.02
+    np.testing.assert_array_equal(clear_states(cell, q, 0.02, 640, 0.07), [True, False])
