@@ -17,10 +17,8 @@ An instance's start and goal are random configurations (every joint uniform in [
 except shoulder_lift uniform in [-pi, 0]: the upper arm above the horizontal; below it the
 floor makes most instances infeasible; with ``joint_range="full"``, every joint uniform over
 its whole range, +-2 pi and the elbow +-pi) with a clearance of more than ``clearance``
-(0.02 m) from everything (on the capsules, or where they read closer, on the fine model of the
-meshes, as ``load_problem`` judges: ``clear_states``), kept only where moving every arm
-straight to its goal (linear joint interpolation, all arms together, checked at
-``line_samples`` >= 50 points) collides on the capsules -- the
+(0.02 m) from everything, kept only where moving every arm straight to its goal (linear joint
+interpolation, all arms together, checked at ``line_samples`` >= 50 points) collides -- the
 paper's "collisions would occur if each agent moved directly toward its target". Any contact
 counts (self, arm-arm, floor, obstacles); note that in ``ring2`` (bases 1.2 m apart) most such
 instances collide only by self-collision along the line. ``line_collision="inter"`` keeps only
@@ -56,7 +54,6 @@ from typing import Any
 import numpy as np
 
 from .collision import CellCollision
-from .fine import refined
 from .problem import DEFAULT_DT, DEFAULT_HORIZON, Problem, parse_problem
 from .robot import DOF, ArmModel, load_arm_model
 
@@ -67,9 +64,6 @@ FLOOR_WALLS = (-1.5 * math.pi, 0.5 * math.pi)  # shoulder_lift pointing the uppe
 ALL_GROUPS = ("self_", "inter", "env")  # CellDistances fields
 LINE_COLLISION_GROUPS = {"any": ALL_GROUPS, "inter": ("inter",)}
 JOINT_RANGES = ("paper", "full")
-# m: how much closer than the meshes the capsules may read (measured largest 58 mm, BENCHMARKS.md):
-# a state the capsules put closer than the start/goal clearance by less is measured on the pieces
-FINE_REACH = 0.06
 # A motion's horizon over its minimum duration at the limits: the paper's 5 s for the longest
 # motion of its joint ranges (2 pi: 2.73 s) is 1.83 times it.
 HORIZON_SLACK = 1.8
@@ -346,21 +340,6 @@ def straight_line_minimum(cell: CellCollision, starts: np.ndarray, goals: np.nda
     return out
 
 
-def clear_states(cell: CellCollision, q: np.ndarray, clearance: float, chunk: int,
-                 exact: float) -> np.ndarray:
-    """(M,) which configurations q (M, N, 6) keep more than ``clearance`` from everything: on
-    the capsules, or, where they cannot tell (closer than that by less than ``FINE_REACH``), on
-    the fine model as ``load_problem`` judges (``planner.fine``: the meshes' convex pieces)."""
-    caps = min_distances(cell, q, chunk, exact_below=exact)
-    ok = caps > clearance
-    zone = np.flatnonzero(~ok & (caps > clearance - FINE_REACH))
-    for lo in range(0, len(zone), chunk):
-        rows = zone[lo:lo + chunk]
-        dist = cell.evaluate(q[rows], gradients=False, exact_below=exact)
-        ok[rows] = _per_config_minimum(refined(cell.fine, dist, q[rows], clearance), len(rows)) > clearance
-    return ok
-
-
 def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
                       settings: GeneratorSettings | None = None) -> Problem:
     """Instance ``index`` of a scenario (a validated ``Problem`` named like ``ring2-0007``)."""
@@ -378,7 +357,7 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
         cell = CellCollision(template)
         for _ in range(st.max_batches):
             q = draw_configurations(rng, (2 * st.batch, n), st.joint_range)
-            ok = clear_states(cell, q, st.clearance, st.chunk, exact)
+            ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
             valid = q[ok]
             pairs = len(valid) // 2
             if pairs == 0:

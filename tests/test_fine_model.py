@@ -189,14 +189,3 @@ def test_the_game_ends_at_a_start_the_capsules_put_inside_the_clearance():
     assert result.success and result.converged, result.message
     assert result.iterations <= 5
 
-
-def test_the_scenario_generator_draws_states_clear_on_the_pieces():
-    """A state 8 mm apart on the capsules and 23 mm on the pieces is clear by the generator's
-    2 cm, as load_problem judges it; one with the pieces in contact is not."""
-    from planner.scenarios import clear_states
-
-    cell = CellCollision(_one_arm(FOLDED, FOLDED))
-    touching = FOLDED + [0, 0, 0.15, 0, 0, 0]  # the elbow folded on: the pieces meet
-    q = np.array([FOLDED, touching])[:, None]
-    assert cell.evaluate(q[:1], gradients=False).minimum() < 0.02
-    np.testing.assert_array_equal(clear_states(cell, q, 0.02, 640, 0.07), [True, False])

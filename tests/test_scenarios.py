@@ -10,7 +10,6 @@ import pytest
 
 from planner.cell import load_cell
 from planner.collision import CellCollision
-from planner.fine import refined
 from planner.problem import load_problem
 from planner.scenarios import (
     CELL_BASES,
@@ -99,9 +98,7 @@ def test_start_and_goal_clear_and_within_sampling_ranges(instances):
             cell = CellCollision(p)
             for key in ("start", "goal"):
                 q = np.array([[getattr(a, key) for a in p.arms]])
-                # clear by 2 cm on the capsules, or where they read closer, on the meshes' pieces
-                dist = cell.evaluate(q, gradients=False)
-                assert refined(cell.fine, dist, q, 0.02).minimum() > 0.02
+                assert cell.evaluate(q, gradients=False).minimum() > 0.02
                 assert np.all(np.abs(q) <= math.pi)
                 assert np.all((q[..., 1] >= -math.pi) & (q[..., 1] <= 0.0))  # shoulder_lift
             check_problem_states(p)  # the problem parser's own check agrees

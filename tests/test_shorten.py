@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ilqarm_exec.execution.check import check_plan
 from planner.collision import CellCollision
-from planner.problem import parse_obstacle
-from planner.scenarios import GeneratorSettings, generate
+from planner.problem import load_problem, parse_obstacle
+from planner.scenarios import generate
 from planner.shorten import shorten, shrunk
 from planner.strategy import StrategyOptions, plan
 from planner.validate import CellValidator
+
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def _goal(problem) -> np.ndarray:
@@ -22,9 +25,10 @@ def _goal(problem) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def detour():
-    """A full-range ring2 instance (seed 0): the straight line collides, the game's plan
-    detours; planned with and without shortening."""
-    problem = generate("ring2", 1, seed=0, settings=GeneratorSettings(joint_range="full"))[0]
+    """A full-range ring2 instance (ring2-0000 of seed 0 as the capsule-sampling generator
+    drew it, kept as a file: the tests below rely on how the game goes on it): the straight
+    line collides, the game's plan detours; planned with and without shortening."""
+    problem = load_problem(DATA / "ring2_full_detour.toml")
     wide = plan(problem, StrategyOptions(shorten=False, adaptive_step=False))
     short = plan(problem, StrategyOptions(shorten_step=None, adaptive_step=False))  # at convergence
     assert wide.success and short.success

@@ -15,9 +15,8 @@ Each link's triangles are split recursively in two, the piece with the largest h
 first, by the median plane (along x, y or z of the link frame, whichever leaves the smallest
 hull volume) of the triangles' centroids, until the link has ``--pieces`` pieces. A piece is
 the convex hull of every vertex of its triangles, so every triangle lies inside one piece:
-the pieces enclose the meshes by construction (tests/test_cad_geometry.py checks it). Vertices
-are written in micrometres, rounded away from the piece's centroid (they stay outside what
-they enclose).
+the pieces enclose the meshes by construction (tests/test_fine_model.py checks it, to the
+micrometre the vertices are written with: rounded away from the piece's centroid).
 """
 
 from __future__ import annotations
@@ -36,7 +35,6 @@ sys.path.insert(0, str(ROOT))
 
 from planner import cad  # noqa: E402
 from planner.fine import ARM_PIECES, GRIPPER_PIECES  # noqa: E402
-from planner.robot import load_arm_model  # noqa: E402
 
 PIECES = 6  # per link: the gap to the meshes is under 1 mm at the median with 6 (BENCHMARKS.md)
 
@@ -92,13 +90,11 @@ def main(argv: list[str] | None = None) -> int:
            "frames": "the planner's link frames (UR's DH frames), m", "links": {}}
     for link, mesh in cad.ur5e_link_meshes().items():
         arm["links"][link] = hulls(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.pieces)
-    flange = load_arm_model().flange_placement
     gripper = {"source": "MuJoCo Menagerie Robotiq 2F-85 (BSD-2)",
                "frames": "the flange frame, m", "states": {}}
     for state in cad.GRIPPER_STATES:
         mesh = cad.merged(cad.gripper_parts(state))
         gripper["states"][state] = hulls(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.pieces)
-    del flange  # pieces stay in the flange frame, as the preset's capsules
     for what, data in (("arm", arm["links"]), ("gripper", gripper["states"])):
         print(what, {k: (len(v), sum(len(p) for p in v)) for k, v in data.items()}, "(pieces, vertices)")
     if not args.no_write:
