@@ -209,7 +209,7 @@ class CellValidator:
         """Step t of a link pair on the fine model: (proven clear, smallest distance measured,
         when the first violation is). First at ``first_tau`` (where the capsules are deepest:
         a real contact is usually confirmed by that one measure), then samples the step and proves
-        each interval between samples free of contact -- ``(h_i + h_i+1 - delta_i) / 2 >= 0``,
+        each interval between samples keeps ``need`` -- ``(h_i + h_i+1 - delta_i) / 2 >= need``,
         delta_i bounding how far any point of the two links can move in it (``motion_levers``
         times each joint's largest speed in the interval, plus a moving sphere's path) --
         halving intervals it cannot prove, up to ``FINE_MAX_SAMPLES`` samples."""
@@ -248,7 +248,7 @@ class CellValidator:
             if low < need:
                 return False, low, float(t * dt + taus[int(np.argmax(h < need))])
             delta = ((np.maximum(v[:-1], v[1:]) * w[None]).sum(axis=(1, 2)) + speed) * np.diff(taus)
-            open_ = np.nonzero(h[:-1] + h[1:] - delta < 0.0)[0]
+            open_ = np.nonzero(0.5 * (h[:-1] + h[1:] - delta) < need)[0]
             if not len(open_):
                 return True, low, -1.0
             if len(taus) + len(open_) > FINE_MAX_SAMPLES:
