@@ -80,6 +80,10 @@ class CellDistances:
         values = [g.d.min() for g in (self.self_, self.inter, self.env) if g.d.size]
         return float(min(values)) if values else float("inf")
 
+    def groups(self) -> dict[str, PairDistances]:
+        """The pair groups by the names ``CellCollision.describe_entry`` takes."""
+        return {"self": self.self_, "inter": self.inter, "env": self.env}
+
 
 @dataclass
 class _Geometry:
@@ -553,7 +557,7 @@ class CellCollision:
     def worst_entry(self, dist: CellDistances, index: int) -> tuple[str, int, int, float]:
         """(group, g, k, distance) of the closest pair at configuration ``index``."""
         best = ("", 0, 0, np.inf)
-        for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
+        for group, pd in dist.groups().items():
             d = pd.d[index]
             if d.size and d.min() < best[3]:
                 g, k = np.unravel_index(int(d.argmin()), d.shape)

@@ -128,8 +128,9 @@ class FineModel:
         self.cell = cell
         table = _arm_piece_table()
         link_names = [c.link for c in cell.arm.capsules]
-        self._link_joint = {c.link: c.joint for c in cell.arm.capsules}
-        self._link_joint[TOOL_LINK] = DOF
+        # the joint whose frame each link is rigid with (``Frames.poses`` index)
+        self.link_joint = {c.link: c.joint for c in cell.arm.capsules}
+        self.link_joint[TOOL_LINK] = DOF
         self.pieces: list[dict[str, tuple[Piece, ...]]] = []
         for model in cell.arm_models:
             arm = {link: table[link] for link in dict.fromkeys(link_names)}
@@ -148,6 +149,7 @@ class FineModel:
         self._static_shapes = {o: coal_shape(obs) for o, obs in enumerate(cell.obstacles)
                                if not obs.moves}
         self._arrays: dict[tuple, tuple] = {}
+        self._levers: dict[tuple, np.ndarray] = {}
 
     # --- what an entry is -----------------------------------------------------------------
     def entry_pair(self, group: str, g: int, k: int) -> tuple:
@@ -199,7 +201,7 @@ class FineModel:
     def _placed(self, arm: int, link: str, poses: np.ndarray):
         """A link's pieces at the link poses: shapes, world poses (P, 4, 4), centres, radii."""
         shapes, local, centers, radii = self._link(arm, link)
-        T = poses[arm, self._link_joint[link]]
+        T = poses[arm, self.link_joint[link]]
         return shapes, T @ local, centers @ T[:3, :3].T + T[:3, 3], radii
 
     def distance(self, pair: tuple, poses: np.ndarray, time: float = 0.0,
@@ -244,6 +246,28 @@ class FineModel:
         return best
 
 
+    def levers(self, arm: int, link: str) -> np.ndarray:
+        """(6,) for each joint j: a bound on the distance from joint j's axis to any point of the
+        link's pieces, whatever the configuration (0 for the joints that do not move the link):
+        the chain of joint origins from joint j to the link's own joint, each pair rigid in one
+        link, then the farthest piece point from that joint's origin. A point of the link moves at
+        most sum_j |path_j| * lever_j."""
+        key = (arm, link)
+        if key not in self._levers:
+            poses = self.cell.frames(np.zeros((1, self.cell.n_arms, DOF))).poses[0, arm]
+            origins = poses[1:, :3, 3]  # joint j + 1's axis passes through origins[j]
+            jl = self.link_joint[link]
+            out = np.zeros(DOF)
+            if jl > 0:
+                far = max(float(np.linalg.norm(poses[jl, :3, :3] @ p.center + poses[jl, :3, 3] - origins[jl - 1]))
+                          + p.radius for p in self.pieces[arm][link])
+                for j in range(jl - 1, -1, -1):  # joint j + 1
+                    chain = sum(float(np.linalg.norm(origins[i + 1] - origins[i])) for i in range(j, jl - 1))
+                    out[j] = chain + far
+            self._levers[key] = out
+        return self._levers[key]
+
+
 def coal_shape(obs) -> coal.CollisionGeometry:
     """An obstacle of a problem (box, cylinder, sphere) as a coal shape at its centre."""
     if obs.type == "box":
@@ -257,24 +281,20 @@ def _tf(T: np.ndarray) -> coal.Transform3s:
     return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
 
 
-GROUPS = ("self", "inter", "env")
-
-
 def refined(fine: FineModel, dist, q: np.ndarray, below, times: np.ndarray | None = None):
     """``dist`` (``CellCollision.evaluate`` at q (M, N, 6)) with every entry closer than
     ``below`` (a scalar, or per group a scalar or an array shaped like its ``d``) raised to its link pair's
     fine distance where that is larger: the better of two lower bounds of the meshes' distance.
     A link pair is measured once per configuration, however many of its capsule pairs are close.
     ``times`` (M,) s: when each configuration is (moving spheres); without, they are not refined."""
-    groups = {"self": dist.self_, "inter": dist.inter, "env": dist.env}
     out = {}
     poses = None
     memo: dict[tuple, float] = {}
-    for name in GROUPS:
-        d = groups[name].d
+    for name, pd in dist.groups().items():
+        d = pd.d
         close = np.argwhere(d < (below[name] if isinstance(below, dict) else below)) if d.size else ()
         if not len(close):
-            out[name] = groups[name]
+            out[name] = pd
             continue
         if poses is None:
             poses = fine.cell.frames(q).poses
@@ -288,29 +308,5 @@ def refined(fine: FineModel, dist, q: np.ndarray, below, times: np.ndarray | Non
                 t = 0.0 if times is None else float(times[m])
                 memo[key] = fine.distance(pair, poses[m], t)
             d[m, g, k] = max(d[m, g, k], memo[key])
-        out[name] = dataclasses.replace(groups[name], d=d)
+        out[name] = dataclasses.replace(pd, d=d)
     return dataclasses.replace(dist, self_=out["self"], inter=out["inter"], env=out["env"])
-
-
-def motion_levers(fine: FineModel, arm: int, link: str) -> np.ndarray:
-    """(6,) for each joint j: a bound on the distance from joint j's axis to any point of the
-    link's pieces, whatever the configuration (0 for the joints that do not move the link):
-    the chain of joint origins from joint j to the link's own joint, each pair rigid in one
-    link, then the farthest piece point from that joint's origin. A point of the link moves at
-    most sum_j |path_j| * lever_j."""
-    key = (arm, link)
-    cache_ = fine.__dict__.setdefault("_levers", {})
-    if key not in cache_:
-        cell = fine.cell
-        poses = cell.frames(np.zeros((1, cell.n_arms, DOF))).poses[0, arm]
-        origins = poses[1:, :3, 3]  # joint j + 1's axis passes through origins[j]
-        jl = fine._link_joint[link]
-        out = np.zeros(DOF)
-        if jl > 0:
-            far = max(float(np.linalg.norm(poses[jl, :3, :3] @ p.center + poses[jl, :3, 3] - origins[jl - 1]))
-                      + p.radius for p in fine.pieces[arm][link])
-            for j in range(jl - 1, -1, -1):  # joint j + 1
-                chain = sum(float(np.linalg.norm(origins[i + 1] - origins[i])) for i in range(j, jl - 1))
-                out[j] = chain + far
-        cache_[key] = out
-    return cache_[key]

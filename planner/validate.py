@@ -32,7 +32,7 @@ import numpy as np
 
 from .collision import CellCollision, capsule_world
 from .compiled import kernel
-from .fine import motion_levers, refined
+from .fine import refined
 from .kinematics import chain_reach
 from .problem import Problem
 from .robot import DOF
@@ -100,12 +100,12 @@ class CellValidator:
         # (exact where it matters: a pair closer than the clearance has a sphere gap below it)
         end_dist = cell.evaluate(ends, gradients=False, exact_below=clearance + 1e-3,
                                  times=np.array([0.0, problem.horizon]))
-        self._end_capsules = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
+        self._end_capsules = {g: pd.d for g, pd in end_dist.groups().items()}
         # where the capsules are inside the clearance at an end, the game's knots are judged on
         # the fine model near that end (``knots_clear``): the end itself cannot move away
         self.near_fine_ends = any(bool(np.any(d < clearance)) for d in self._end_capsules.values() if d.size)
         end_dist = refined(cell.fine, end_dist, ends, clearance, times=np.array([0.0, problem.horizon]))
-        self._end_d = {"self": end_dist.self_.d, "inter": end_dist.inter.d, "env": end_dist.env.d}
+        self._end_d = {g: pd.d for g, pd in end_dist.groups().items()}
         self.relaxing = any(bool(np.any(d < clearance)) for d in self._end_d.values() if d.size)
         self._pairs: dict[tuple, tuple] = {}  # capsule entry -> fine link pair (``_entry_pair``)
 
@@ -187,12 +187,10 @@ class CellValidator:
         # the fine model (the end cannot move away; what may be kept there is the fine
         # model's); elsewhere the capsules' verdict stands, so the game goes on until its own
         # model is clear, as the cost wants.
-        groups = [(g, pd.d) for g, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env))
-                  if pd.d.size]
-        zone = {g: np.where(np.asarray(self.thresholds(g, d, q, self._end_capsules)) < self.clearance,
-                            self.clearance, -np.inf) for g, d in groups}
+        zone = {g: np.where(np.asarray(self.thresholds(g, pd.d, q, self._end_capsules)) < self.clearance,
+                            self.clearance, -np.inf) for g, pd in dist.groups().items() if pd.d.size}
         dist = refined(self.cell.fine, dist, q, zone)
-        for group, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
+        for group, pd in dist.groups().items():
             if pd.d.size and np.any(pd.d < self.thresholds(group, pd.d, q)):
                 return False
         return True
@@ -210,7 +208,7 @@ class CellValidator:
         when the first violation is). First at ``first_tau`` (where the capsules are deepest:
         a real contact is usually confirmed by that one measure), then samples the step and proves
         each interval between samples keeps ``need`` -- ``(h_i + h_i+1 - delta_i) / 2 >= need``,
-        delta_i bounding how far any point of the two links can move in it (``motion_levers``
+        delta_i bounding how far any point of the two links can move in it (``FineModel.levers``
         times each joint's largest speed in the interval, plus a moving sphere's path) --
         halving intervals it cannot prove, up to ``FINE_MAX_SAMPLES`` samples."""
         cell, dt, fine = self.cell, self.problem.dt, self.cell.fine
@@ -220,14 +218,13 @@ class CellValidator:
         if len(other) == 2 and isinstance(other[1], str):  # a link of an arm
             b, lb = other
             if b == a:  # a self pair moves only through the joints between its links
-                ja, jb = fine._link_joint[la], fine._link_joint[lb]
-                lo, hi = (la, lb) if ja <= jb else (lb, la)
-                w[a] = motion_levers(fine, a, hi)
-                w[a, :fine._link_joint[lo]] = 0.0
+                lo, hi = sorted((la, lb), key=fine.link_joint.__getitem__)
+                w[a] = fine.levers(a, hi)
+                w[a, :fine.link_joint[lo]] = 0.0
             else:
-                w[a], w[b] = motion_levers(fine, a, la), motion_levers(fine, b, lb)
+                w[a], w[b] = fine.levers(a, la), fine.levers(b, lb)
         else:
-            w[a] = motion_levers(fine, a, la)
+            w[a] = fine.levers(a, la)
             if other[0] == "moving":
                 speed = float(np.linalg.norm(cell.moving_spheres[other[1]].velocity))
 
@@ -336,8 +333,7 @@ class CellValidator:
         thr = {name: self.thresholds(name, d, q) for name, d, _ in groups}
         step_thr = {name: (t if np.isscalar(t) else np.minimum(t[:-1], t[1:])) for name, t in thr.items()}
         # Knots the capsules put closer than allowed, measured again on the fine model.
-        knot_d = refined(cell.fine, dist, q, thr, times=np.arange(len(q)) * dt)
-        knot_d = {"self": knot_d.self_.d, "inter": knot_d.inter.d, "env": knot_d.env.d}
+        knot_d = {g: pd.d for g, pd in refined(cell.fine, dist, q, thr, times=np.arange(len(q)) * dt).groups().items()}
         min_d = float(min((d.min() for d in knot_d.values() if d.size), default=np.inf))
         hit: tuple[float, str, str] | None = None  # (time, description, group)
         for name, _, _ in groups:  # the earliest knot where a pair is closer than it may be

@@ -130,7 +130,7 @@ class ChompProblem:
         def dpot(d):
             return np.where(d < 0, -1.0, -(eps - d) / eps)
 
-        for name, pd in (("self", dist.self_), ("inter", dist.inter), ("env", dist.env)):
+        for name, pd in dist.groups().items():
             if not pd.d.size:
                 continue
             per = pd.d.reshape(M, pd.d.shape[1], -1).min(axis=(0, 2))  # per arm / arm pair
