@@ -27,7 +27,9 @@ Refused commands are counted by reason in ``stats`` and the last one is named in
 Watchdog: while streaming (OK), no valid command for ``watchdog_ms`` (default 50) -> FAULT
 "watchdog" and a synchronized stop. Between commands (a late packet) the setpoint is
 extrapolated from the last command (with its acceleration for up to two periods, then at
-constant velocity) until the watchdog fires.
+constant velocity) until the watchdog fires. The watchdog counts the adapter loop's running time: a gap
+between two ``update`` calls longer than 5 periods is this host's stall, not the sender's
+silence (``loop_stalls``).
 
 Stopping: unless the hardware brakes by itself (UR servoStop), the adapter streams a synchronized
 braking profile from the current setpoint: every joint's velocity falls linearly to zero at the
@@ -47,6 +49,7 @@ import numpy as np
 
 from planner.robot import DOF, ArmLimits, load_arm_model
 
+from .loop_stalls import LoopStalls
 from .protocol import (
     AdapterStatus,
     ControlCode,
@@ -107,14 +110,19 @@ class CommandResult(NamedTuple):
 
 
 class Watchdog:
-    """Fires when no valid command arrived for ``timeout_ms`` while armed."""
+    """Fires when no valid command arrived for ``timeout_ms`` while armed, counted in the
+    control loop's running time when the loop notes its cycles in ``stalls`` (``loop_stalls``:
+    a loop that was not scheduled does not blame the sender for its own stall)."""
 
-    def __init__(self, timeout_ms: float = 50.0, clock: Clock = time.monotonic_ns):
+    def __init__(self, timeout_ms: float = 50.0, clock: Clock = time.monotonic_ns,
+                 stalls: LoopStalls | None = None):
         if not timeout_ms > 0:
             raise ValueError("timeout_ms must be positive")
         self.timeout_ns = int(round(timeout_ms * 1e6))
         self.clock = clock
+        self.stalls = stalls
         self.last_kick_ns: int | None = None
+        self._stalled_at_kick = 0
 
     @property
     def timeout_ms(self) -> float:
@@ -127,6 +135,7 @@ class Watchdog:
     def kick(self, now_ns: int | None = None) -> None:
         """A valid command arrived (arms the watchdog if it was not)."""
         self.last_kick_ns = self.clock() if now_ns is None else int(now_ns)
+        self._stalled_at_kick = self.stalls.total_ns if self.stalls is not None else 0
 
     def disarm(self) -> None:
         self.last_kick_ns = None
@@ -134,7 +143,10 @@ class Watchdog:
     def elapsed_ns(self, now_ns: int | None = None) -> int:
         if self.last_kick_ns is None:
             return 0
-        return (self.clock() if now_ns is None else int(now_ns)) - self.last_kick_ns
+        now = self.clock() if now_ns is None else int(now_ns)
+        if self.stalls is None:
+            return now - self.last_kick_ns
+        return self.stalls.silence_ns(self.last_kick_ns, self._stalled_at_kick, now)
 
     def expired(self, now_ns: int | None = None) -> bool:
         return self.armed and self.elapsed_ns(now_ns) > self.timeout_ns
@@ -178,7 +190,9 @@ class Adapter(abc.ABC):
         self.limits = limits if limits is not None else default_limits()
         self.config = config or AdapterConfig()
         self.clock = clock
-        self.watchdog = Watchdog(self.config.watchdog_ms, clock)
+        # (a cycle further than 5 periods from the last: this loop's own stall, as dt's clamp)
+        self.stalls = LoopStalls(int(5 * self.config.period_s * 1e9))
+        self.watchdog = Watchdog(self.config.watchdog_ms, clock, self.stalls)
         self.stats = ReceiveStats()
         self.stop_deceleration = float(self.config.stop_deceleration
                                        or 2.0 * float(np.min(self.limits.acceleration)))
@@ -261,6 +275,7 @@ class Adapter(abc.ABC):
         self._streaming = False
         self.watchdog.disarm()
         self._last_update_ns = None
+        self.stalls.restart()
 
     def disconnect(self) -> None:
         """Stop and release the hardware. For a smooth stop, ``stop()`` and ``update()`` until
@@ -368,6 +383,7 @@ class Adapter(abc.ABC):
         if self._last_update_ns is not None:
             dt = min(max((now - self._last_update_ns) * 1e-9, 0.0), 5 * self.config.period_s)
         self._last_update_ns = now
+        self.stalls.cycle(now)
         self._measure()
         fault = self._hw_poll()
         if fault is not None:

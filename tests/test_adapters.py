@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from hw_adapters.base import AdapterConfig, Watchdog, check_command
+from hw_adapters.loop_stalls import LoopStalls
 from hw_adapters.cellspec import ArmSetup, load_setup
 from hw_adapters.protocol import (
     AdapterStatus,
@@ -352,6 +353,50 @@ def test_watchdog_unit():
         Watchdog(0)
     with pytest.raises(ValueError):
         AdapterConfig(watchdog_ms=-1)
+
+
+def test_watchdog_counts_the_loops_running_time_not_its_own_stalls():
+    """A loop cycling at 500 Hz fires 50 ms after the last command; a 150 ms stall of the loop
+    itself (its host not scheduling it) is not the sender's silence: the command sent meanwhile
+    lands at the next cycle and nothing fires; a sender that stays silent is found after 50 ms
+    of the loop's running time."""
+    period = 2_000_000
+    t = [0]
+    stalls = LoopStalls(5 * period)
+    w = Watchdog(50, clock=lambda: t[0], stalls=stalls)
+
+    def run_until(end_ns):
+        while t[0] < end_ns:
+            t[0] += period
+            stalls.cycle(t[0])
+            if w.expired():
+                return t[0]
+        return None
+
+    stalls.cycle(t[0])
+    w.kick()
+    assert run_until(40_000_000) is None
+    t[0] += 150_000_000  # the loop's stall
+    stalls.cycle(t[0])
+    assert not w.expired()
+    assert stalls.worst_ns == 150_000_000 and stalls.total_ns == 140_000_000
+    w.kick(t[0] - 1_000_000)  # the command the executor sent meanwhile, stamped on receipt
+    assert run_until(t[0] + 30_000_000) is None
+    kicked = t[0]
+    w.kick()
+    fired = run_until(kicked + 200_000_000)
+    assert fired is not None and 50_000_000 < fired - kicked <= 52_000_000
+    # silent through a stall: the stall does not count, the running time before and after does
+    t[0] += 10 * period
+    w.kick()
+    assert run_until(t[0] + 30_000_000) is None
+    t[0] += 100_000_000
+    stalls.cycle(t[0])
+    assert not w.expired()
+    fired = run_until(t[0] + 100_000_000)
+    assert fired is not None and w.elapsed_ns() > w.timeout_ns
+    with pytest.raises(ValueError):
+        LoopStalls(0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -211,6 +211,80 @@ def test_sigstop_executor_watchdogs_stop_arms_within_100ms(cross_and_plan, tmp_p
         stop_process(node)
 
 
+def test_a_frozen_adapter_node_is_found_by_the_missing_state_check(cross_and_plan, executor_session):
+    """The adapters' process frozen (SIGSTOP) mid-motion: its link stays up (no liveliness
+    loss), its state reports stop, and the executor stops the motion once no state came for
+    100 ms of its own running time."""
+    problem, result = cross_and_plan
+    port, session = executor_session
+    node = start_node(port)
+    try:
+        recorder = Recorder()
+        link = CellLink(session, CELL, result.arm_names)
+        executor = Executor(link, problem.robot.limits, observer=recorder)
+        out = {}
+        thread = threading.Thread(target=lambda: out.setdefault("r", executor.execute(result, result.goal)))
+        thread.start()
+        wait_for(lambda: len(recorder.commands) > 600, 15, "the motion to be under way")
+        frozen_ns = time.monotonic_ns()
+        os.kill(node.pid, signal.SIGSTOP)
+        thread.join(0.4)
+        os.kill(node.pid, signal.SIGCONT)
+        thread.join(20)
+        res = out["r"]
+        assert res.outcome == "aborted" and res.reason.startswith("no state from"), res.summary()
+        latency_ms = (res.stop_started_ns - frozen_ns) / 1e6
+        print(f"SIGSTOP of the adapters -> stop commanded after {latency_ms:.1f} ms")
+        assert 90 < latency_ms < 400  # (the last report came a period or so before the freeze)
+        wait_for(lambda: all(link.states()[a][0].at_rest for a in result.arm_names), 5, "the arms at rest")
+        link.close()
+    finally:
+        stop_process(node)
+
+
+def test_a_stall_of_the_whole_host_does_not_stop_the_motion(cross_and_plan, tmp_path):
+    """Executor and adapters frozen together for 150 ms (a host that did not schedule either:
+    a VM's stolen time): neither blames the other for its own stall. The adapters' watchdog
+    and the executor's missing-state check count their loops' running time, so the motion
+    goes on and ends at the goal."""
+    problem, result = cross_and_plan
+    plan_path = tmp_path / "plan.json"
+    result.save(plan_path)
+    port, observe_port = zs.free_port(), zs.free_port()
+    node = start_node(port, listen=observe_port)
+    executor = subprocess.Popen(
+        [sys.executable, "-m", "ilqarm_exec", "execute", str(plan_path), "--port", str(port),
+         "--out", str(tmp_path / "run")],
+        env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watcher = zs.open_session(zs.ADAPTER_CONFIG, connect=[zs.loopback_endpoint(observe_port)])
+    moving = {a: False for a in result.arm_names}
+
+    def on_state(payload, t, key):
+        m = P.decode(payload)
+        if m.status == AdapterStatus.OK and m.cmd_seq > 0:
+            moving[m.arm] = True
+    sub = zs.declare_state_subscriber(watcher, CELL, None, on_state)
+    try:
+        wait_for(lambda: all(moving.values()), 30, "the motion to start")
+        time.sleep(1.0)
+        for _ in range(2):  # twice, a second apart
+            for proc in (node, executor):
+                os.kill(proc.pid, signal.SIGSTOP)
+            time.sleep(0.15)
+            for proc in (executor, node):
+                os.kill(proc.pid, signal.SIGCONT)
+            time.sleep(1.0)
+        output = executor.communicate(timeout=60)[0]
+        execution = json.loads((tmp_path / "run" / "execution.json").read_text())
+        assert executor.returncode == 0 and execution["outcome"] == "succeeded", output
+        assert max(execution["final_error"]) <= 0.01
+    finally:
+        sub.undeclare()
+        watcher.close()
+        stop_process(executor)
+        stop_process(node)
+
+
 def _violating(plan: Plan, kind: str) -> Plan:
     q, qd, qdd = plan.q.copy(), plan.qd.copy(), plan.qdd.copy()
     if kind == "position":

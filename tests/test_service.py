@@ -175,14 +175,14 @@ def test_plan_run_busy_cancel(service):
             client.execute(plan_id=planned["plan_id"], timeout=10)
         assert busy.value.code == "busy"
         status = client.wait_idle(30)
-        assert status["last_result"]["outcome"] == "succeeded"
+        assert status["last_result"]["outcome"] == "succeeded", status["last_result"]
         assert final_summary(Path(started["run_dir"]))["recorder"]["writer_spare"] is True  # started ahead
         assert np.allclose(joints(status), [[3.942, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # run the way back (TOML text body), waiting for the end
         back = reversed_problem()
         result = client.run(back, timeout=120)
-        assert result["outcome"] == "succeeded" and result["planned"]["success"]
+        assert result["outcome"] == "succeeded" and result["planned"]["success"], result
         assert np.allclose(joints(client.status()), [[2.342, -1.9, 1.9, -1.571, -1.571, 0.0]] * 2, atol=0.01)
 
         # cancel mid-motion: the arms stop, the run folder records the cancel and the requests
@@ -191,10 +191,10 @@ def test_plan_run_busy_cancel(service):
             run=client.call("run", json.dumps({"problem": PROBLEM.read_text()}), timeout=120)))
         runner.start()
         deadline = time.monotonic() + 60
-        while client.status()["state"] != "executing":
-            assert time.monotonic() < deadline, "the run never started executing"
+        start = joints(client.status())
+        while np.max(np.abs(joints(client.status()) - start)) < 0.3:  # well under way
+            assert time.monotonic() < deadline, "the run never got under way"
             time.sleep(0.05)
-        time.sleep(1.5)
         moving = joints(client.status())
         cancel = client.cancel("test cancel")
         runner.join(30)
@@ -343,8 +343,13 @@ def test_a_world_update_re_solves_the_running_run_and_is_recorded(service):
     assert np.allclose(joints(status)[0], raw["arms"][0]["goal"], atol=0.01)
     summary = final_summary(Path(last["run_dir"]))
     kinds = [e["kind"] for e in summary["events"]]
-    # the bad update: refused (a "resolve" event only); the good one: update, splice, resolve
-    assert (kinds.count("update"), kinds.count("splice"), kinds.count("resolve")) == (1, 1, 2), kinds
+    # the bad update: refused (a "resolve" event only); the good one: update, splice, resolve;
+    # a re-solve that came too late for its knot (a loaded host) is tried once more from a later
+    # knot: one more splice_refused and resolve each time
+    retries = kinds.count("splice_refused")
+    assert all(e["detail"].startswith("too late") for e in summary["events"]
+               if e["kind"] == "splice_refused"), summary["events"]
+    assert (kinds.count("update"), kinds.count("splice"), kinds.count("resolve")) == (1, 1, 2 + retries), kinds
     # the re-solved plan is recorded beside the one the run started with, at its splice's time,
     # and drawn in Rerun from then on
     from ilqarm_exec.recording import ros2_msgs as M

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from hw_adapters import zenoh_session
+from hw_adapters.loop_stalls import LoopStalls
 from hw_adapters.protocol import (
     AdapterStatus,
     ControlCode,
@@ -53,7 +54,7 @@ class ExecutorConfig:
     goal_speed_tolerance: float = 0.01  # rad/s, "at rest" at the end
     goal_time_tolerance: float = 2.0  # s after the final approach to settle within tolerance
     start_tolerance: float = 0.01  # rad, plan start vs measured state
-    state_timeout: float = 0.1  # s without a state report from an arm: abort
+    state_timeout: float = 0.1  # s without a state report from an arm (this loop running): abort
     ready_timeout: float = 10.0  # s to wait for every adapter's liveliness and first state
     start_delay: float = 0.02  # s between the last check and the first command
     retime: bool = False  # slow a plan that fails the Ruckig check down until it passes
@@ -404,6 +405,10 @@ class Executor:
         n = len(names)
         period = 1.0 / cfg.rate_hz
         timeout_ns = int(cfg.state_timeout * 1e9)
+        # silence is counted in this loop's running time: after its own stall, the states that
+        # came meanwhile are still with the receive thread (``loop_stalls``)
+        stalls = LoopStalls(int(5e9 * period))
+        seen_ns, stalled_at = dict.fromkeys(names, -1), dict.fromkeys(names, 0)
         track = np.zeros(n)
         lateness: list[float] = []
         phase, phase_t0, traj = "plan", 0.0, None
@@ -433,6 +438,7 @@ class Executor:
                 if phase != "stopping":
                     stream.skip(skipped)
             lateness.append(late)
+            stalls.cycle(time.monotonic_ns())
             t = i * period
             # --- command for t: the table at plan tick u, or the synchronized stop
             finished = False
@@ -473,12 +479,15 @@ class Executor:
                         reason = f"adapter of {arm} lost (liveliness)"
                         break
                     report, recv_ns = states[arm]
+                    if recv_ns != seen_ns[arm]:
+                        seen_ns[arm], stalled_at[arm] = recv_ns, stalls.total_ns
+                    silence_ns = stalls.silence_ns(recv_ns, stalled_at[arm], now_ns)
                     if report.status == AdapterStatus.FAULT:
                         reason = f"{arm} fault {report.fault.name}: {report.message}"
                     elif report.status in (AdapterStatus.STOPPING, AdapterStatus.STOPPED):
                         reason = f"{arm} adapter stopped ({report.status.name}: {report.message})"
-                    elif now_ns - recv_ns > timeout_ns and now_ns - t0_ns > timeout_ns:
-                        reason = f"no state from {arm} for {(now_ns - recv_ns) / 1e6:.0f} ms"
+                    elif silence_ns > timeout_ns and now_ns - t0_ns > timeout_ns:
+                        reason = f"no state from {arm} for {silence_ns / 1e6:.0f} ms"
                     elif (unsafe := safety_problem(report)) is not None:
                         reason = f"{arm} {unsafe}"
                     else:
