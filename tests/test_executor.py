@@ -278,6 +278,8 @@ def test_a_stall_of_the_whole_host_does_not_stop_the_motion(cross_and_plan, tmp_
         execution = json.loads((tmp_path / "run" / "execution.json").read_text())
         assert executor.returncode == 0 and execution["outcome"] == "succeeded", output
         assert max(execution["final_error"]) <= 0.01
+        stalls = [e["detail"] for e in execution["events"] if e["kind"] == "stall"]
+        assert len([d for d in stalls if int(d.split(" ms")[0].split()[-1]) >= 100]) == 2, stalls
     finally:
         sub.undeclare()
         watcher.close()

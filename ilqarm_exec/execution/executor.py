@@ -45,6 +45,8 @@ from .link import CellLink, Event, ExecutionObserver
 from .safety import safety_problem
 from .splicing import PreparedSplice
 
+STALL_EVENT_S = 0.02  # s: a tick this late is an event (the adapters' watchdog fires at 50 ms)
+
 
 @dataclass(frozen=True)
 class ExecutorConfig:
@@ -437,6 +439,9 @@ class Executor:
                 late -= skipped * period
                 if phase != "stopping":
                     stream.skip(skipped)
+                if late + skipped * period >= STALL_EVENT_S:  # told: an adapter's watchdog may fire
+                    self._event(result, "stall", f"the control loop woke {(late + skipped * period) * 1e3:.0f} ms "
+                                                 f"late at t = {(i - skipped) * period:.3f} s")
             lateness.append(late)
             stalls.cycle(time.monotonic_ns())
             t = i * period
