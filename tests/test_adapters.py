@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from hw_adapters.base import AdapterConfig, Watchdog, check_command
-from hw_adapters.loop_stalls import LoopStalls
 from hw_adapters.cellspec import ArmSetup, load_setup
+from hw_adapters.loop_stalls import LoopStalls
 from hw_adapters.protocol import (
     AdapterStatus,
     ControlCode,
