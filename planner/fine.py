@@ -268,6 +268,26 @@ class FineModel:
         return self._levers[key]
 
 
+    def pair_levers(self, pair: tuple) -> np.ndarray:
+        """(N, 6): how far the two links of ``pair`` (``entry_pair``) can move closer per unit
+        path of each joint of each arm (``levers``); a self pair moves only through the joints
+        between its links, an obstacle or the floor not at all (a moving sphere's own speed is
+        the caller's)."""
+        (a, la), other = pair
+        w = np.zeros((self.cell.n_arms, DOF))
+        if len(other) == 2 and isinstance(other[1], str):  # a link of an arm
+            b, lb = other
+            if b == a:
+                lo, hi = sorted((la, lb), key=self.link_joint.__getitem__)
+                w[a] = self.levers(a, hi)
+                w[a, :self.link_joint[lo]] = 0.0
+            else:
+                w[a], w[b] = self.levers(a, la), self.levers(b, lb)
+        else:
+            w[a] = self.levers(a, la)
+        return w
+
+
 def coal_shape(obs) -> coal.CollisionGeometry:
     """An obstacle of a problem (box, cylinder, sphere) as a coal shape at its centre."""
     if obs.type == "box":

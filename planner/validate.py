@@ -212,21 +212,9 @@ class CellValidator:
         times each joint's largest speed in the interval, plus a moving sphere's path) --
         halving intervals it cannot prove, up to ``FINE_MAX_SAMPLES`` samples."""
         cell, dt, fine = self.cell, self.problem.dt, self.cell.fine
-        (a, la), other = pair
-        w = np.zeros((self.n, DOF))
-        speed = 0.0
-        if len(other) == 2 and isinstance(other[1], str):  # a link of an arm
-            b, lb = other
-            if b == a:  # a self pair moves only through the joints between its links
-                lo, hi = sorted((la, lb), key=fine.link_joint.__getitem__)
-                w[a] = fine.levers(a, hi)
-                w[a, :fine.link_joint[lo]] = 0.0
-            else:
-                w[a], w[b] = fine.levers(a, la), fine.levers(b, lb)
-        else:
-            w[a] = fine.levers(a, la)
-            if other[0] == "moving":
-                speed = float(np.linalg.norm(cell.moving_spheres[other[1]].velocity))
+        other = pair[1]
+        w = fine.pair_levers(pair)
+        speed = float(np.linalg.norm(cell.moving_spheres[other[1]].velocity)) if other[0] == "moving" else 0.0
 
         def at(taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             tau = taus[:, None, None]

@@ -189,3 +189,44 @@ def test_the_game_ends_at_a_start_the_capsules_put_inside_the_clearance():
     assert result.success and result.converged, result.message
     assert result.iterations <= 5
 
+
+
+def test_the_motion_checker_leaves_a_start_the_capsules_put_inside_its_margin():
+    """The sampling stage's and the baselines' checker near such a start: the entries the start
+    holds inside the margin are judged on the pieces there, so a path is found (on the capsules
+    alone no edge could leave the start); a segment folding the elbow on into the pieces' contact
+    is still refused; and what a found path keeps, measured densely, is what the checker says:
+    the margin on the capsules away from the start, the start's own bound near it."""
+    from planner.motion.checker import MotionChecker
+    from planner.motion.near_ends import flat
+    from planner.motion.sampling import SamplingSettings, sample_path
+    from planner.validate import NEAR_END_RAD
+
+    goal = np.array([1.2, -1.8, 1.6, -1.2, 1.5, 0.5])
+    problem = _one_arm(FOLDED, goal, horizon=5.0)
+    margin = 0.02  # the baselines' (clearance + 1 cm): the folded start's capsules read 8 mm
+    checker = MotionChecker(problem, margin=margin)
+    assert checker.min_distance(FOLDED[None, None])[0] < margin and checker.near is not None
+    assert checker.valid(FOLDED[None, None])[0]
+    fold = FOLDED + np.array([0.0, 0.0, 0.15, 0.0, 0.0, 0.0])
+    assert not checker.segment_clear(FOLDED[None], fold[None])
+    assert not checker.valid(fold[None, None])[0]
+    path = sample_path(problem, checker, settings=SamplingSettings(margin=margin - CLEARANCE))
+    assert path is not None and len(path.waypoints) >= 3  # the straight motion is not clear
+    cell = checker.cell
+    for a, b in zip(path.waypoints[:-1], path.waypoints[1:]):
+        q = a[None] + np.linspace(0.0, 1.0, 200)[:, None, None] * (b - a)[None]
+        dist = cell.evaluate(q, gradients=False, exact_below=1.0)
+        capsules = flat(dist)
+        best = flat(refined(cell.fine, dist, q, 1.0))
+        near = np.max(np.abs(q[:, 0] - FOLDED), axis=1) <= NEAR_END_RAD
+        assert capsules[~near].min(initial=np.inf) >= margin - 1e-9
+        assert best[near].min(initial=np.inf) >= margin - 1e-9  # the start keeps 2.6 cm there
+
+
+def test_the_motion_checker_is_the_capsules_one_where_the_ends_keep_its_margin():
+    from planner.motion.checker import MotionChecker
+
+    start = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+    checker = MotionChecker(_one_arm(start, start + 0.5), margin=0.02)
+    assert checker.near is None

@@ -13,6 +13,9 @@ f apart and the pair's bound delta (for the whole segment), the pair is clear in
 that are not proven are bisected; all samples of one round are one batched
 ``CellCollision.evaluate`` call, and pairs whose bounding spheres are far apart keep that gap
 (a lower bound) instead of an exact distance -- all the proof needs.
+
+Near a start or goal that the capsules put inside the margin, the entries concerned are judged
+on the fine model there (``near_ends``), so that a start clear on the meshes can be left.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from ..problem import Problem
 from ..robot import DOF
 from ..solver import PlannerOptions
 from ..validate import CellValidator
+from .near_ends import NearEnds, flat
 from .timing import TimedPath
 
 DEFAULT_MARGIN = 0.01  # m: baselines keep this much more than the problem's clearance (0.02 at 0.01)
@@ -91,6 +95,7 @@ class MotionChecker:
         self._inter_b = R[cell.inter_caps[:, 1]]
         n_other = len(cell.env_others)
         self._env_R = np.repeat(R[cell.moving], n_other, axis=0)  # (Ke, 6), env entry k order
+        self.near = NearEnds.for_checker(self)  # None: the ends keep the margin on the capsules
 
     # ---------------------------------------------------------------------------------------
     def _evaluate(self, q: np.ndarray, exact_below: float):
@@ -101,21 +106,22 @@ class MotionChecker:
         self.stats.states += len(q)
         return dist
 
-    @staticmethod
-    def _flat(dist) -> np.ndarray:
-        m = dist.self_.d.shape[0]
-        parts = [g.d.reshape(m, -1) for g in (dist.self_, dist.inter, dist.env) if g.d.size]
-        return np.concatenate(parts, axis=1)
+    _flat = staticmethod(flat)
 
     def min_distance(self, q: np.ndarray, exact_below: float | None = None) -> np.ndarray:
-        """Per-configuration minimum distance (M,) of q (M, N, 6); exact below ``exact_below``
-        (default: the margin), a lower bound above it."""
+        """Per-configuration minimum capsule distance (M,) of q (M, N, 6); exact below
+        ``exact_below`` (default: the margin), a lower bound above it."""
         eb = self.margin if exact_below is None else exact_below
         return self._flat(self._evaluate(np.asarray(q, float), eb)).min(axis=1)
 
     def valid(self, q: np.ndarray) -> np.ndarray:
-        """Whether each configuration (M, N, 6) keeps the margin."""
-        return self.min_distance(q) >= self.margin
+        """Whether each configuration (M, N, 6) keeps the margin (near a start or goal inside
+        it, what ``near_ends`` requires there)."""
+        if self.near is None:
+            return self.min_distance(q) >= self.margin
+        q = np.asarray(q, float)
+        dist = self._evaluate(q, self.margin)
+        return self.near.config_check(self._flat(dist), dist, q)
 
     def state_valid(self, q: np.ndarray) -> bool:
         t0 = time.perf_counter()
@@ -142,6 +148,10 @@ class MotionChecker:
         a, b = np.asarray(a, float).reshape(self.n, DOF), np.asarray(b, float).reshape(self.n, DOF)
         dq = b - a
         delta = self.motion_bounds(dq)
+        if self.near is not None:
+            zone_lo, zone_hi = self.near.segment_zones(a, dq)
+            if np.any((zone_lo <= zone_hi) & np.isfinite(self.near.required)):
+                return self._segment_clear_near(a, dq, delta, zone_lo, zone_hi)
         dmax = float(delta.max()) if delta.size else 0.0
         k0 = max(1, int(np.ceil(dmax / self.target_motion)))
         margin = self.margin
@@ -167,6 +177,65 @@ class MotionChecker:
             mid = 0.5 * (lo_f + hi_f)
             dm = self._flat(self._evaluate(a[None] + mid[:, None, None] * dq[None], exact_below))
             if np.any(dm.min(axis=1) < margin):
+                return False
+            lo_f, hi_f = np.concatenate([lo_f, mid]), np.concatenate([mid, hi_f])
+            lo_d, hi_d = np.concatenate([lo_d, dm]), np.concatenate([dm, hi_d])
+
+    def _segment_clear_near(self, a: np.ndarray, dq: np.ndarray, delta: np.ndarray,
+                            zone_lo: np.ndarray, zone_hi: np.ndarray) -> bool:
+        """``segment_clear`` for a segment that passes near a start or goal the capsules put
+        inside the margin: the same proof, with each near entry's requirement, distance and
+        motion bound inside its zones (``near_ends``; the zones' borders are samples)."""
+        near, margin = self.near, self.margin
+        cols = near.entries
+        bound = delta.copy()
+        bound[cols] = np.maximum(delta[cols], near.fine_motion(dq))
+        dmax = float(bound.max())
+        k0 = max(1, int(np.ceil(dmax / self.target_motion)))
+        exact_below = margin + 0.5 * dmax / k0 + 0.01
+        some = zone_lo <= zone_hi
+        borders = np.concatenate([zone_lo[some], zone_hi[some]])
+        borders = borders[(borders > 0.0) & (borders < 1.0)]
+
+        def measure(fr: np.ndarray) -> np.ndarray | None:
+            """Flat distances at the fractions fr, the near entries on their zone's bound; None
+            when some sample itself does not keep what it must."""
+            q = a[None] + fr[:, None, None] * dq[None]
+            dist = self._evaluate(q, exact_below)
+            raw = self._flat(dist)
+            f = fr[:, None, None]  # a zone's border inside the segment keeps the margin already
+            zone = (((zone_lo[None] < f) | (zone_lo[None] <= 0.0)) & ((f < zone_hi[None]) | (zone_hi[None] >= 1.0))
+                    & (zone_lo[None] <= zone_hi[None]))
+            need, fine = near.requirements(zone)  # (S, E)
+            if np.any(fine & (raw[:, cols] < margin)):
+                raw[:, cols] = np.where(fine, near.refine(dist, q, fine)[:, cols], raw[:, cols])
+            ok = np.all(np.delete(raw, cols, axis=1) >= margin, axis=1) & np.all(raw[:, cols] >= need, axis=1)
+            return raw if bool(np.all(ok)) else None
+
+        fr = np.unique(np.concatenate([np.linspace(0.0, 1.0, k0 + 1), borders]))
+        d = measure(fr)
+        if d is None:
+            return False
+        lo_f, hi_f, lo_d, hi_d = fr[:-1], fr[1:], d[:-1], d[1:]
+        while True:
+            width = hi_f - lo_f
+            inside = (zone_lo[None] <= lo_f[:, None, None]) & (hi_f[:, None, None] <= zone_hi[None])
+            need, _ = near.requirements(inside)  # (I, E) per interval
+            required = np.full((len(width), len(delta)), margin)
+            required[:, cols] = need
+            # a near entry's samples may be on the fine bound: its intervals use the larger
+            # motion bound (valid for the larger of the two distances) everywhere
+            proven = 0.5 * (lo_d + hi_d - width[:, None] * bound[None]) >= required
+            open_ = ~np.all(proven, axis=1)
+            if not np.any(open_):
+                self.stats.edges_valid += 1
+                return True
+            if np.any(width[open_] < self.min_interval):
+                return False
+            lo_f, hi_f, lo_d, hi_d = lo_f[open_], hi_f[open_], lo_d[open_], hi_d[open_]
+            mid = 0.5 * (lo_f + hi_f)
+            dm = measure(mid)
+            if dm is None:
                 return False
             lo_f, hi_f = np.concatenate([lo_f, mid]), np.concatenate([mid, hi_f])
             lo_d, hi_d = np.concatenate([lo_d, dm]), np.concatenate([dm, hi_d])

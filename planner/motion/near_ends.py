@@ -1,0 +1,156 @@
+"""The motion checker near a start or goal that the capsules put inside its margin.
+
+The capsules are about a centimetre fatter than UR's meshes (BENCHMARKS.md, "The fine model"),
+so a real start can be clear on the meshes and still closer than the margin, even penetrating,
+on the capsules. Without help, no edge could leave such a start: the sampling stage and the
+baselines would fail a problem the validator and the game accept. So, as the validator does
+(``planner/validate.py``), for each entry (capsule pair) closer than the margin at an end:
+
+* while every arm of the entry is within ``NEAR_END_RAD`` (every joint) of its configuration at
+  that end, the entry is judged on the better of two lower bounds of the meshes' distance, the
+  capsules' and the fine model's (``planner/fine.py``), and must keep what the end itself allows:
+  the margin if the end keeps it on that bound, else the clearance if the end keeps that, else
+  the end's own distance less ``END_TOLERANCE``;
+* everywhere else it keeps the margin on the capsules, as every other entry does.
+
+Along a straight segment the zone of an end is an interval of the segment (a box in joint space
+is convex), and its ends become samples, so no proven interval straddles a zone's border. Inside
+the zone the interval proof uses the larger of the two motion bounds: the capsules'
+(``MotionChecker.motion_bounds``) and the fine model's lever bounds (``FineModel.pair_levers``),
+both valid for the larger of the two distances. Entries against a moving sphere keep the
+capsules' verdict (the checker has no time).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..fine import refined
+from ..validate import END_TOLERANCE, NEAR_END_RAD
+
+
+class NearEnds:
+    """Zones and requirements of the entries a start or goal holds inside the margin (module
+    doc); ``None`` from ``for_checker`` when the ends keep the margin on the capsules."""
+
+    def __init__(self, checker, ends: np.ndarray, raw: np.ndarray, ref: np.ndarray,
+                 layout: list[tuple[str, tuple[int, int]]], entries: np.ndarray):
+        cell, margin = checker.cell, checker.margin
+        clearance = checker.problem.clearance
+        self.cell, self.margin, self.layout = cell, margin, layout
+        self.ends = ends  # (2, N, 6): start, goal
+        self.entries = entries  # flat indices closer than the margin at some end
+        flagged = raw[:, entries] < margin  # (2, E)
+        r = ref[:, entries]
+        keep = np.where(r >= margin, margin, np.where(r >= clearance, clearance, np.maximum(r - END_TOLERANCE, 0.0)))
+        self.required = np.where(flagged, keep, np.inf)  # (2, E): inf where that end does not relax it
+        self.arms = [checker_entry_arms(cell, layout, int(f)) for f in entries]
+        fine = cell.fine
+        self.levers = np.stack([fine.pair_levers(entry_pair(fine, layout, int(f))).ravel() for f in entries])
+
+    @classmethod
+    def for_checker(cls, checker) -> NearEnds | None:
+        problem, cell, margin = checker.problem, checker.cell, checker.margin
+        ends = np.array([[a.start for a in problem.arms], [a.goal for a in problem.arms]], dtype=float)
+        dist = cell.evaluate(ends, gradients=False, exact_below=margin + 1e-3)
+        raw = flat(dist)
+        layout = [(name, pd.d.shape[1:]) for name, pd in dist.groups().items() if pd.d.size]
+        entries = np.nonzero(np.any(raw < margin, axis=0))[0]
+        entries = np.array([f for f in entries if entry_pair(cell.fine, layout, int(f))[1][0] != "moving"],
+                           dtype=int)
+        if not len(entries):
+            return None
+        ref = flat(refined(cell.fine, dist, ends, margin))
+        return cls(checker, ends, raw, ref, layout, entries)
+
+    # --- where the zones are -----------------------------------------------------------
+    def _arm_zones_at(self, q: np.ndarray) -> np.ndarray:
+        """(M, 2, N): whether each arm of each configuration (M, N, 6) is near each end."""
+        return np.max(np.abs(q[:, None] - self.ends[None]), axis=-1) <= NEAR_END_RAD
+
+    def _entry_zones(self, arm_zone: np.ndarray) -> np.ndarray:
+        """(..., 2, E) from arm zones (..., 2, N): every arm of the entry in the zone."""
+        return np.stack([np.all(arm_zone[..., list(arms)], axis=-1) for arms in self.arms], axis=-1)
+
+    def segment_zones(self, a: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (2, E): the fractions of the segment a + f dq inside each end's zone
+        for each entry (lo > hi: nowhere)."""
+        lo = np.zeros((2, self.cell.n_arms))
+        hi = np.ones((2, self.cell.n_arms))
+        for e in range(2):
+            c = a - self.ends[e]  # (N, 6): c + f dq within +-R, joint by joint
+            with np.errstate(divide="ignore", invalid="ignore"):
+                f1, f2 = (-NEAR_END_RAD - c) / dq, (NEAR_END_RAD - c) / dq
+            still = dq == 0.0
+            outside = still & (np.abs(c) > NEAR_END_RAD)
+            f_lo = np.where(still, -np.inf, np.minimum(f1, f2))
+            f_hi = np.where(still, np.inf, np.maximum(f1, f2))
+            lo[e] = np.maximum(lo[e], f_lo.max(axis=1))
+            hi[e] = np.minimum(hi[e], f_hi.min(axis=1))
+            hi[e, np.any(outside, axis=1)] = -np.inf
+        entry_lo = np.stack([lo[:, list(arms)].max(axis=1) for arms in self.arms], axis=1)
+        entry_hi = np.stack([hi[:, list(arms)].min(axis=1) for arms in self.arms], axis=1)
+        return entry_lo, entry_hi
+
+    # --- what is measured and required -------------------------------------------------
+    def requirements(self, zone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(need (..., E), fine (..., E)) for entry zones (..., 2, E): what each entry must keep
+        and whether it is judged on the fine bound."""
+        in_zone = zone & np.isfinite(self.required)
+        need = np.min(np.where(in_zone, self.required, np.inf), axis=-2)
+        return np.where(np.isfinite(need), need, self.margin), np.any(in_zone, axis=-2)
+
+    def refine(self, dist, q: np.ndarray, fine_mask: np.ndarray) -> np.ndarray:
+        """Flat distances (M, K) of ``dist`` at q (M, N, 6), the entries of ``fine_mask``
+        (M, E) raised to the fine model's distance where the capsules are inside the margin."""
+        below_flat = np.full((len(q), sum(int(np.prod(s)) for _, s in self.layout)), -np.inf)
+        below_flat[:, self.entries] = np.where(fine_mask, self.margin, -np.inf)
+        below, at = {}, 0
+        for name, shape in self.layout:
+            size = int(np.prod(shape))
+            below[name] = below_flat[:, at:at + size].reshape((len(q),) + shape)
+            at += size
+        for name in dist.groups():
+            below.setdefault(name, -np.inf)
+        return flat(refined(self.cell.fine, dist, q, below))
+
+    def config_check(self, raw: np.ndarray, dist, q: np.ndarray) -> np.ndarray:
+        """Whether each configuration (M, N, 6) keeps what every entry must (raw: its flat
+        capsule distances, (M, K))."""
+        need, fine = self.requirements(self._entry_zones(self._arm_zones_at(q)))
+        ok = np.all(np.delete(raw, self.entries, axis=1) >= self.margin, axis=1)
+        value = raw[:, self.entries]
+        if np.any(fine & (value < self.margin)):
+            value = np.where(fine, self.refine(dist, q, fine)[:, self.entries], value)
+        return ok & np.all(value >= need, axis=1)
+
+    def fine_motion(self, dq: np.ndarray) -> np.ndarray:
+        """(E,): bound on each entry's fine distance change along a segment of joint change dq."""
+        return self.levers @ np.abs(dq).ravel()
+
+
+def flat(dist) -> np.ndarray:
+    """(M, K): every group's distances side by side (self, inter, env; empty groups left out)."""
+    m = dist.self_.d.shape[0]
+    return np.concatenate([g.d.reshape(m, -1) for g in (dist.self_, dist.inter, dist.env) if g.d.size], axis=1)
+
+
+def _locate(layout: list[tuple[str, tuple[int, int]]], f: int) -> tuple[str, int, int]:
+    for name, (G, K) in layout:
+        if f < G * K:
+            return name, f // K, f % K
+        f -= G * K
+    raise IndexError(f)
+
+
+def entry_pair(fine, layout, f: int) -> tuple:
+    return fine.entry_pair(*_locate(layout, f))
+
+
+def checker_entry_arms(cell, layout, f: int) -> tuple[int, ...]:
+    """The arms whose joints move a flat entry's pair."""
+    name, g, _ = _locate(layout, f)
+    if name == "inter":
+        return tuple(int(x) for x in cell.arm_pairs[g])
+    return (g,)
+
