@@ -22,7 +22,12 @@ interpolation, all arms together, checked at ``line_samples`` >= 50 points) coll
 paper's "collisions would occur if each agent moved directly toward its target". Any contact
 counts (self, arm-arm, floor, obstacles); note that in ``ring2`` (bases 1.2 m apart) most such
 instances collide only by self-collision along the line. ``line_collision="inter"`` keeps only
-instances where two arms' links touch on the line (stricter, slower to sample).
+instances where two arms' links touch on the line (stricter, slower to sample). Both the
+clearance and the contact are judged on the validator's model (``model="fine"``: where the
+capsules are closer than that, the better of theirs and the fine pieces' distance, so a state
+the real arm clears but the capsules do not is drawn too, and a line touching only on the
+capsules does not count); ``model="capsules"`` draws the instances of the tables measured
+before the fine model.
 
 Obstacles: 3-5 of them, each a box, cylinder or sphere whose dimensions as written in the
 problem file (box ``size`` components, sphere ``radius``, cylinder ``radius`` and ``length``)
@@ -54,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from .collision import CellCollision
+from .fine import refined
 from .problem import DEFAULT_DT, DEFAULT_HORIZON, Problem, parse_problem
 from .robot import DOF, ArmModel, load_arm_model
 
@@ -64,6 +70,10 @@ FLOOR_WALLS = (-1.5 * math.pi, 0.5 * math.pi)  # shoulder_lift pointing the uppe
 ALL_GROUPS = ("self_", "inter", "env")  # CellDistances fields
 LINE_COLLISION_GROUPS = {"any": ALL_GROUPS, "inter": ("inter",)}
 JOINT_RANGES = ("paper", "full")
+MODELS = ("fine", "capsules")
+# m: a configuration whose capsules penetrate deeper than this is not asked of the pieces (the
+# capsules exceed the meshes by at most 57.5 mm on the pairs measured: BENCHMARKS.md)
+CAPSULE_EXCESS = 0.08
 # A motion's horizon over its minimum duration at the limits: the paper's 5 s for the longest
 # motion of its joint ranges (2 pi: 2.73 s) is 1.83 times it.
 HORIZON_SLACK = 1.8
@@ -161,6 +171,10 @@ class GeneratorSettings:
     # [-pi, 0]) or "full" (every joint over its whole range)
     joint_range: str = "paper"
     problem_clearance: float = 0.01  # m: the instances' clearance (Problem.clearance)
+    # The model that judges the states' clearance and the straight line's contact: "fine" (the
+    # better of the capsules' and UR's meshes' convex pieces: the validator's verdicts) or
+    # "capsules" (the cost's model alone: the instances of the tables before the fine model)
+    model: str = "fine"
 
     def __post_init__(self):
         if self.line_samples < 50:
@@ -169,6 +183,8 @@ class GeneratorSettings:
             raise ValueError(f"line_collision must be one of {', '.join(LINE_COLLISION_GROUPS)}")
         if self.joint_range not in JOINT_RANGES:
             raise ValueError(f"joint_range must be one of {', '.join(JOINT_RANGES)}")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {', '.join(MODELS)}")
         if self.clearance < self.problem_clearance:
             raise ValueError("the start/goal clearance must be at least the problems' clearance")
 
@@ -299,6 +315,20 @@ def min_distances(cell: CellCollision, q: np.ndarray, chunk: int = 640,
     return out
 
 
+def verdict_minimum(cell: CellCollision, q: np.ndarray, below: float, chunk: int = 640,
+                    groups: tuple[str, ...] = ALL_GROUPS) -> np.ndarray:
+    """``min_distances`` on the validator's model: per configuration (M, N, 6), where the capsules
+    read at most ``below``, the better of the capsules' and the fine pieces' distance of every
+    entry closer than ``below`` (``planner.fine.refined``). Exact below ``below``."""
+    out = min_distances(cell, q, chunk, groups, exact_below=below + 0.05)
+    close = np.flatnonzero((out <= below) & (out > -CAPSULE_EXCESS))
+    for lo in range(0, len(close), chunk):
+        idx = close[lo:lo + chunk]
+        dist = cell.evaluate(q[idx], gradients=False, exact_below=below + 1e-3)
+        out[idx] = _per_config_minimum(refined(cell.fine, dist, q[idx], below), len(idx), groups)
+    return out
+
+
 def _has_broad_phase(cell: CellCollision) -> bool:
     try:
         return "exact_below" in inspect.signature(cell.evaluate).parameters
@@ -357,7 +387,10 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
         cell = CellCollision(template)
         for _ in range(st.max_batches):
             q = draw_configurations(rng, (2 * st.batch, n), st.joint_range)
-            ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
+            if st.model == "fine":
+                ok = verdict_minimum(cell, q.reshape(-1, n, DOF), st.clearance, st.chunk) > st.clearance
+            else:
+                ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
             valid = q[ok]
             pairs = len(valid) // 2
             if pairs == 0:
@@ -371,9 +404,13 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
                                              stop_at_collision=True,
                                              groups=LINE_COLLISION_GROUPS[st.line_collision],
                                              exact_below=exact)
-            hits = np.flatnonzero(line_min < 0.0)
-            if len(hits):
-                k = int(hits[0])
+            groups = LINE_COLLISION_GROUPS[st.line_collision]
+            for k in np.flatnonzero(line_min < 0.0):
+                if st.model == "fine":  # the contact confirmed on the pieces
+                    line = starts[k][None] + (goals[k] - starts[k])[None] * np.linspace(
+                        0.0, 1.0, st.line_samples)[:, None, None]
+                    if not verdict_minimum(cell, line, 0.0, st.chunk, groups).min() < 0.0:
+                        continue
                 return parse_problem(_problem_dict(name, bases, starts[k], goals[k], obstacles, st,
                                                    template.robot), robot=template.robot)
     raise GenerationError(f"{name}: no start/goal pair found whose straight-line motion collides")

@@ -21,6 +21,7 @@ from planner.scenarios import (
     get_scenario,
     min_distances,
     ring_bases,
+    verdict_minimum,
     write_instances,
 )
 from planner.states import check_problem_states
@@ -35,13 +36,16 @@ def instances():
     return {name: generate(name, COUNT, seed=SEED) for name in SCENARIOS}
 
 
-def _line_min(problem, samples=50):
-    cell = CellCollision(problem)
+def _line(problem, samples=50):
     start = np.array([a.start for a in problem.arms])
     goal = np.array([a.goal for a in problem.arms])
     s = np.linspace(0.0, 1.0, samples)
-    line = start[None] + (goal - start)[None] * s[:, None, None]
-    return min_distances(cell, line)
+    return start[None] + (goal - start)[None] * s[:, None, None]
+
+
+def _line_min(problem, samples=50):
+    """The straight line's distances on the validator's model (the generators' default)."""
+    return verdict_minimum(CellCollision(problem), _line(problem, samples), 0.0)
 
 
 @pytest.mark.parametrize("n", [2, 3, 4])
@@ -98,7 +102,7 @@ def test_start_and_goal_clear_and_within_sampling_ranges(instances):
             cell = CellCollision(p)
             for key in ("start", "goal"):
                 q = np.array([[getattr(a, key) for a in p.arms]])
-                assert cell.evaluate(q, gradients=False).minimum() > 0.02
+                assert verdict_minimum(cell, q, 0.02)[0] > 0.02
                 assert np.all(np.abs(q) <= math.pi)
                 assert np.all((q[..., 1] >= -math.pi) & (q[..., 1] <= 0.0))  # shoulder_lift
             check_problem_states(p)  # the problem parser's own check agrees
@@ -108,6 +112,27 @@ def test_straight_line_collides(instances):
     for problems in instances.values():
         for p in problems:
             assert _line_min(p).min() < 0.0, p.name
+
+
+def test_states_are_drawn_on_the_validators_model_or_on_the_capsules():
+    """By default a start or goal needs its 2 cm on the validator's model only (capsules, and the
+    pieces where the capsules are closer): some of the dual cell's full-range states are closer
+    on the capsules; with ``model="capsules"`` every one keeps 2 cm on the capsules and its line
+    touches there."""
+    fine = [generate_instance("cell", i, SEED, GeneratorSettings(joint_range="full")) for i in range(12)]
+    capsules_only = [generate_instance("cell", i, SEED, GeneratorSettings(joint_range="full", model="capsules"))
+                     for i in range(4)]
+
+    def capsule_minimum(p):
+        q = np.array([[a.start for a in p.arms], [a.goal for a in p.arms]])
+        return float(min_distances(CellCollision(p), q).min())
+
+    assert any(capsule_minimum(p) <= 0.02 for p in fine)
+    for p in capsules_only:
+        assert capsule_minimum(p) > 0.02
+        assert min_distances(CellCollision(p), _line(p)).min() < 0.0
+    with pytest.raises(ValueError):
+        GeneratorSettings(model="meshes")
 
 
 def test_obstacles(instances):

@@ -100,6 +100,11 @@ def _add_generator_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint-range", choices=("paper", "full"), default="paper",
                    help="draw starts and goals with every joint in [-pi, pi] and shoulder_lift in "
                         "[-pi, 0] (paper, default) or over every joint's whole range (full)")
+    p.add_argument("--draw-model", choices=("fine", "capsules"), default="fine",
+                   help="judge the starts' and goals' clearance and the straight line's contact on "
+                        "the validator's model (fine: capsules, and UR's convex pieces where the "
+                        "capsules are closer; default) or on the capsules alone (the instances "
+                        "of the tables before the fine model)")
 
 
 def _generator_settings(args):
@@ -109,7 +114,8 @@ def _generator_settings(args):
     extra = {}
     if clearance is not None:  # the instances' clearance; starts and goals keep 1 cm more
         extra = {"problem_clearance": clearance, "clearance": max(0.02, clearance + 0.01)}
-    return GeneratorSettings(line_collision=args.line_collision, joint_range=args.joint_range, **extra)
+    return GeneratorSettings(line_collision=args.line_collision, joint_range=args.joint_range,
+                             model=args.draw_model, **extra)
 
 
 def cmd_scenarios(args) -> int:
@@ -241,7 +247,8 @@ def cmd_bench(args) -> int:
     info = machine_info()
     info["wall_time_s"] = round(time.perf_counter() - started, 1)
     settings = {"scenarios": args.scenarios, "variants": args.variants, "count": args.count,
-                "seed": args.seed, "line_collision": args.line_collision, **overrides}
+                "seed": args.seed, "line_collision": args.line_collision,
+                "joint_range": args.joint_range, "draw_model": args.draw_model, **overrides}
     if planners:
         settings.update(planners=planners, variants=None, rrtstar_time=args.rrtstar_time,
                         time_limit=args.time_limit or 120.0, shorten=not args.no_shorten)
