@@ -152,7 +152,8 @@ class StrategyPlanner:
     def checker(self) -> MotionChecker:
         """The sampling stages' collision checker (built when one runs: most plans need none)."""
         return MotionChecker(self.problem, self.solver.cell,
-                             margin=self.problem.clearance + self.options.sampling.margin)
+                             margin=self.problem.clearance + self.options.sampling.margin,
+                             pieces=self.options.sampling.pieces)
 
     # -----------------------------------------------------------------------------------------
     def remaining(self) -> float:

@@ -131,19 +131,35 @@ def test_command_table_and_frames(cross_and_plan, executor_session):
     link.close()
 
 
+def _execute_on_a_thread(problem, result, session):
+    """The executor on a thread of its own (its result in ``out["r"]``), once under way:
+    (link, recorder, thread, out)."""
+    recorder = Recorder()
+    link = CellLink(session, CELL, result.arm_names)
+    executor = Executor(link, problem.robot.limits, observer=recorder)
+    out = {}
+    thread = threading.Thread(target=lambda: out.setdefault("r", executor.execute(result, result.goal)))
+    thread.start()
+    wait_for(lambda: any(c[1] == "plan" for c in recorder.commands[-1:]) and
+             len(recorder.commands) > 600, 15, "the motion to be under way")
+    return link, recorder, thread, out
+
+
+def _execute_subprocess(result, tmp_path, port, *extra) -> subprocess.Popen:
+    """``ilqarm execute`` of ``result`` in a process of its own (a test may freeze it)."""
+    plan_path = tmp_path / "plan.json"
+    result.save(plan_path)
+    return subprocess.Popen(
+        [sys.executable, "-m", "ilqarm_exec", "execute", str(plan_path), "--port", str(port), *extra],
+        env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
 def test_sigkill_one_adapter_stops_the_other_within_50ms(cross_and_plan, executor_session):
     problem, result = cross_and_plan
     port, session = executor_session
     nodes = {"a0": start_node(port, "a0"), "a1": start_node(port, "a1")}
     try:
-        recorder = Recorder()
-        link = CellLink(session, CELL, result.arm_names)
-        executor = Executor(link, problem.robot.limits, observer=recorder)
-        out = {}
-        thread = threading.Thread(target=lambda: out.setdefault("r", executor.execute(result, result.goal)))
-        thread.start()
-        wait_for(lambda: any(c[1] == "plan" for c in recorder.commands[-1:]) and
-                 len(recorder.commands) > 600, 15, "the motion to be under way")
+        link, recorder, thread, out = _execute_on_a_thread(problem, result, session)
         killed_ns = time.monotonic_ns()
         nodes["a1"].kill()
         thread.join(20)
@@ -169,13 +185,9 @@ def test_sigkill_one_adapter_stops_the_other_within_50ms(cross_and_plan, executo
 
 def test_sigstop_executor_watchdogs_stop_arms_within_100ms(cross_and_plan, tmp_path):
     problem, result = cross_and_plan
-    plan_path = tmp_path / "plan.json"
-    result.save(plan_path)
     port, observe_port = zs.free_port(), zs.free_port()
     node = start_node(port, listen=observe_port)
-    executor = subprocess.Popen(
-        [sys.executable, "-m", "ilqarm_exec", "execute", str(plan_path), "--port", str(port)],
-        env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    executor = _execute_subprocess(result, tmp_path, port)
     watcher = zs.open_session(zs.ADAPTER_CONFIG, connect=[zs.loopback_endpoint(observe_port)])
     lock = threading.Lock()
     seen: dict[str, dict] = {a: {} for a in result.arm_names}
@@ -219,13 +231,7 @@ def test_a_frozen_adapter_node_is_found_by_the_missing_state_check(cross_and_pla
     port, session = executor_session
     node = start_node(port)
     try:
-        recorder = Recorder()
-        link = CellLink(session, CELL, result.arm_names)
-        executor = Executor(link, problem.robot.limits, observer=recorder)
-        out = {}
-        thread = threading.Thread(target=lambda: out.setdefault("r", executor.execute(result, result.goal)))
-        thread.start()
-        wait_for(lambda: len(recorder.commands) > 600, 15, "the motion to be under way")
+        link, _, thread, out = _execute_on_a_thread(problem, result, session)
         frozen_ns = time.monotonic_ns()
         os.kill(node.pid, signal.SIGSTOP)
         thread.join(0.4)
@@ -248,14 +254,9 @@ def test_a_stall_of_the_whole_host_does_not_stop_the_motion(cross_and_plan, tmp_
     and the executor's missing-state check count their loops' running time, so the motion
     goes on and ends at the goal."""
     problem, result = cross_and_plan
-    plan_path = tmp_path / "plan.json"
-    result.save(plan_path)
     port, observe_port = zs.free_port(), zs.free_port()
     node = start_node(port, listen=observe_port)
-    executor = subprocess.Popen(
-        [sys.executable, "-m", "ilqarm_exec", "execute", str(plan_path), "--port", str(port),
-         "--out", str(tmp_path / "run")],
-        env=ENV, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    executor = _execute_subprocess(result, tmp_path, port, "--out", str(tmp_path / "run"))
     watcher = zs.open_session(zs.ADAPTER_CONFIG, connect=[zs.loopback_endpoint(observe_port)])
     moving = {a: False for a in result.arm_names}
 

@@ -230,3 +230,23 @@ def test_the_motion_checker_is_the_capsules_one_where_the_ends_keep_its_margin()
     start = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
     checker = MotionChecker(_one_arm(start, start + 0.5), margin=0.02)
     assert checker.near is None
+
+
+def test_the_motion_checker_with_pieces_everywhere_sees_the_real_arms_passages():
+    """Away from the ends the capsules decide (``near_ends``); with ``pieces="everywhere"`` a
+    turn about the base in the folded pose (capsules 8 mm, pieces 26 mm all along) keeps the
+    2 cm margin, and folding on into the pieces' contact is still refused."""
+    from planner.motion.checker import MotionChecker
+
+    start = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+    problem = _one_arm(start, start + 0.5)
+    turned = FOLDED + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+    fold = FOLDED + np.array([0.0, 0.0, 0.15, 0.0, 0.0, 0.0])
+    capsules_only = MotionChecker(problem, margin=0.02)
+    everywhere = MotionChecker(problem, margin=0.02, pieces="everywhere")
+    assert not capsules_only.segment_clear(FOLDED[None], turned[None])
+    assert everywhere.segment_clear(FOLDED[None], turned[None])
+    assert everywhere.valid(np.array([[FOLDED], [turned]])).all()
+    assert not everywhere.segment_clear(FOLDED[None], fold[None])
+    with pytest.raises(ValueError):
+        MotionChecker(problem, pieces="meshes")

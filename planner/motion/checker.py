@@ -80,7 +80,7 @@ class MotionChecker:
 
     def __init__(self, problem: Problem, cell: CellCollision | None = None,
                  margin: float = DEFAULT_MARGIN, target_motion: float = 0.08,
-                 min_interval: float = 1e-4):
+                 min_interval: float = 1e-4, pieces: str = "near_ends"):
         self.problem = problem
         self.cell = cell = cell or CellCollision(problem)
         self.margin, self.target_motion, self.min_interval = margin, target_motion, min_interval
@@ -95,7 +95,10 @@ class MotionChecker:
         self._inter_b = R[cell.inter_caps[:, 1]]
         n_other = len(cell.env_others)
         self._env_R = np.repeat(R[cell.moving], n_other, axis=0)  # (Ke, 6), env entry k order
-        self.near = NearEnds.for_checker(self)  # None: the ends keep the margin on the capsules
+        # where the pieces judge: near an end the capsules put inside the margin, or everywhere
+        if pieces not in ("near_ends", "everywhere"):
+            raise ValueError("pieces must be 'near_ends' or 'everywhere'")
+        self.near = NearEnds.for_checker(self, everywhere=pieces == "everywhere")
 
     # ---------------------------------------------------------------------------------------
     def _evaluate(self, q: np.ndarray, exact_below: float):
@@ -156,27 +159,35 @@ class MotionChecker:
         k0 = max(1, int(np.ceil(dmax / self.target_motion)))
         margin = self.margin
         exact_below = margin + 0.5 * dmax / k0 + 0.01
-        fr = np.linspace(0.0, 1.0, k0 + 1)
-        # The start is measured too (its distances enter the first interval's proof).
-        d = self._flat(self._evaluate(a[None] + fr[:, None, None] * dq[None], exact_below))
-        if np.any(d.min(axis=1) < margin):
+
+        def measure(fr: np.ndarray) -> np.ndarray | None:
+            d = self._flat(self._evaluate(a[None] + fr[:, None, None] * dq[None], exact_below))
+            return None if np.any(d.min(axis=1) < margin) else d
+
+        return self._prove(np.linspace(0.0, 1.0, k0 + 1), measure, delta, lambda lo_f, hi_f: margin)
+
+    def _prove(self, fr: np.ndarray, measure, bound: np.ndarray, required) -> bool:
+        """The interval proof of the module doc over a segment's fractions: ``measure(fr)`` gives
+        the (flat) distances at samples, None when a sample itself does not keep what it must;
+        ``bound`` each entry's motion bound over the whole segment; ``required(lo, hi)`` what
+        each entry must keep in the intervals (lo, hi). Intervals not proven are halved."""
+        d = measure(fr)  # the start is measured too (its distances enter the first interval's proof)
+        if d is None:
             return False
-        # intervals (lo, hi) as index pairs into the sample arrays
-        lo_f, hi_f = fr[:-1], fr[1:]
-        lo_d, hi_d = d[:-1], d[1:]
+        lo_f, hi_f, lo_d, hi_d = fr[:-1], fr[1:], d[:-1], d[1:]
         while True:
             width = hi_f - lo_f
-            proven = 0.5 * (lo_d + hi_d - width[:, None] * delta[None]) >= margin
+            proven = 0.5 * (lo_d + hi_d - width[:, None] * bound[None]) >= required(lo_f, hi_f)
             open_ = ~np.all(proven, axis=1)
             if not np.any(open_):
                 self.stats.edges_valid += 1
                 return True
             if np.any(width[open_] < self.min_interval):
-                return False  # hugging the margin: count it as touching
+                return False  # hugging what it must keep: count it as touching
             lo_f, hi_f, lo_d, hi_d = lo_f[open_], hi_f[open_], lo_d[open_], hi_d[open_]
             mid = 0.5 * (lo_f + hi_f)
-            dm = self._flat(self._evaluate(a[None] + mid[:, None, None] * dq[None], exact_below))
-            if np.any(dm.min(axis=1) < margin):
+            dm = measure(mid)
+            if dm is None:
                 return False
             lo_f, hi_f = np.concatenate([lo_f, mid]), np.concatenate([mid, hi_f])
             lo_d, hi_d = np.concatenate([lo_d, dm]), np.concatenate([dm, hi_d])
@@ -188,6 +199,8 @@ class MotionChecker:
         motion bound inside its zones (``near_ends``; the zones' borders are samples)."""
         near, margin = self.near, self.margin
         cols = near.entries
+        # a near entry's samples may be on the fine bound: its intervals use the larger motion
+        # bound (valid for the larger of the two distances) everywhere
         bound = delta.copy()
         bound[cols] = np.maximum(delta[cols], near.fine_motion(dq))
         dmax = float(bound.max())
@@ -198,47 +211,26 @@ class MotionChecker:
         borders = borders[(borders > 0.0) & (borders < 1.0)]
 
         def measure(fr: np.ndarray) -> np.ndarray | None:
-            """Flat distances at the fractions fr, the near entries on their zone's bound; None
-            when some sample itself does not keep what it must."""
             q = a[None] + fr[:, None, None] * dq[None]
             dist = self._evaluate(q, exact_below)
             raw = self._flat(dist)
             f = fr[:, None, None]  # a zone's border inside the segment keeps the margin already
             zone = (((zone_lo[None] < f) | (zone_lo[None] <= 0.0)) & ((f < zone_hi[None]) | (zone_hi[None] >= 1.0))
-                    & (zone_lo[None] <= zone_hi[None]))
+                    & some[None])
             need, fine = near.requirements(zone)  # (S, E)
             if np.any(fine & (raw[:, cols] < margin)):
                 raw[:, cols] = np.where(fine, near.refine(dist, q, fine)[:, cols], raw[:, cols])
             ok = np.all(np.delete(raw, cols, axis=1) >= margin, axis=1) & np.all(raw[:, cols] >= need, axis=1)
             return raw if bool(np.all(ok)) else None
 
-        fr = np.unique(np.concatenate([np.linspace(0.0, 1.0, k0 + 1), borders]))
-        d = measure(fr)
-        if d is None:
-            return False
-        lo_f, hi_f, lo_d, hi_d = fr[:-1], fr[1:], d[:-1], d[1:]
-        while True:
-            width = hi_f - lo_f
+        def required(lo_f: np.ndarray, hi_f: np.ndarray) -> np.ndarray:
             inside = (zone_lo[None] <= lo_f[:, None, None]) & (hi_f[:, None, None] <= zone_hi[None])
-            need, _ = near.requirements(inside)  # (I, E) per interval
-            required = np.full((len(width), len(delta)), margin)
-            required[:, cols] = need
-            # a near entry's samples may be on the fine bound: its intervals use the larger
-            # motion bound (valid for the larger of the two distances) everywhere
-            proven = 0.5 * (lo_d + hi_d - width[:, None] * bound[None]) >= required
-            open_ = ~np.all(proven, axis=1)
-            if not np.any(open_):
-                self.stats.edges_valid += 1
-                return True
-            if np.any(width[open_] < self.min_interval):
-                return False
-            lo_f, hi_f, lo_d, hi_d = lo_f[open_], hi_f[open_], lo_d[open_], hi_d[open_]
-            mid = 0.5 * (lo_f + hi_f)
-            dm = measure(mid)
-            if dm is None:
-                return False
-            lo_f, hi_f = np.concatenate([lo_f, mid]), np.concatenate([mid, hi_f])
-            lo_d, hi_d = np.concatenate([lo_d, dm]), np.concatenate([dm, hi_d])
+            out = np.full((len(lo_f), len(delta)), margin)
+            out[:, cols] = near.requirements(inside)[0]
+            return out
+
+        return self._prove(np.unique(np.concatenate([np.linspace(0.0, 1.0, k0 + 1), borders])),
+                           measure, bound, required)
 
     def path_clear(self, waypoints: np.ndarray) -> bool:
         """Every segment of a polyline (W, N, 6) provably keeps the margin."""

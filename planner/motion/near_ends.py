@@ -31,50 +31,60 @@ from ..validate import END_TOLERANCE, NEAR_END_RAD
 
 class NearEnds:
     """Zones and requirements of the entries a start or goal holds inside the margin (module
-    doc); ``None`` from ``for_checker`` when the ends keep the margin on the capsules."""
+    doc); ``None`` from ``for_checker`` when the ends keep the margin on the capsules. With
+    ``everywhere``, every entry is judged on the fine bound everywhere (a third zone, the whole
+    space, where it keeps the margin): the sampler then sees the passages the real arm has."""
 
     def __init__(self, checker, ends: np.ndarray, raw: np.ndarray, ref: np.ndarray,
-                 layout: list[tuple[str, tuple[int, int]]], entries: np.ndarray):
+                 layout: list[tuple[str, tuple[int, int]]], entries: np.ndarray, everywhere: bool = False):
         cell, margin = checker.cell, checker.margin
         clearance = checker.problem.clearance
         self.cell, self.margin, self.layout = cell, margin, layout
         self.ends = ends  # (2, N, 6): start, goal
-        self.entries = entries  # flat indices closer than the margin at some end
+        self.everywhere = everywhere
+        self.entries = entries  # flat indices closer than the margin at some end (everywhere: all)
         flagged = raw[:, entries] < margin  # (2, E)
         r = ref[:, entries]
         keep = np.where(r >= margin, margin, np.where(r >= clearance, clearance, np.maximum(r - END_TOLERANCE, 0.0)))
-        self.required = np.where(flagged, keep, np.inf)  # (2, E): inf where that end does not relax it
+        required = np.where(flagged, keep, np.inf)  # (2, E): inf where that end does not relax it
+        if everywhere:
+            required = np.concatenate([required, np.full((1, len(entries)), margin)])
+        self.required = required  # (zones, E)
         self.arms = [checker_entry_arms(cell, layout, int(f)) for f in entries]
         fine = cell.fine
         self.levers = np.stack([fine.pair_levers(entry_pair(fine, layout, int(f))).ravel() for f in entries])
 
     @classmethod
-    def for_checker(cls, checker) -> NearEnds | None:
+    def for_checker(cls, checker, everywhere: bool = False) -> NearEnds | None:
         problem, cell, margin = checker.problem, checker.cell, checker.margin
         ends = np.array([[a.start for a in problem.arms], [a.goal for a in problem.arms]], dtype=float)
         dist = cell.evaluate(ends, gradients=False, exact_below=margin + 1e-3)
         raw = flat(dist)
         layout = [(name, pd.d.shape[1:]) for name, pd in dist.groups().items() if pd.d.size]
-        entries = np.nonzero(np.any(raw < margin, axis=0))[0]
-        entries = np.array([f for f in entries if entry_pair(cell.fine, layout, int(f))[1][0] != "moving"],
-                           dtype=int)
+        entries = np.arange(raw.shape[1]) if everywhere else np.nonzero(np.any(raw < margin, axis=0))[0]
+        entries = np.array([f for f in entries if np.isfinite(raw[:, f]).all()
+                            and entry_pair(cell.fine, layout, int(f))[1][0] != "moving"], dtype=int)
         if not len(entries):
             return None
         ref = flat(refined(cell.fine, dist, ends, margin))
-        return cls(checker, ends, raw, ref, layout, entries)
+        return cls(checker, ends, raw, ref, layout, entries, everywhere)
 
     # --- where the zones are -----------------------------------------------------------
     def _arm_zones_at(self, q: np.ndarray) -> np.ndarray:
-        """(M, 2, N): whether each arm of each configuration (M, N, 6) is near each end."""
-        return np.max(np.abs(q[:, None] - self.ends[None]), axis=-1) <= NEAR_END_RAD
+        """(M, zones, N): whether each arm of each configuration (M, N, 6) is near each end (and
+        in the whole space, with ``everywhere``)."""
+        near = np.max(np.abs(q[:, None] - self.ends[None]), axis=-1) <= NEAR_END_RAD
+        if self.everywhere:
+            near = np.concatenate([near, np.ones_like(near[:, :1])], axis=1)
+        return near
 
     def _entry_zones(self, arm_zone: np.ndarray) -> np.ndarray:
-        """(..., 2, E) from arm zones (..., 2, N): every arm of the entry in the zone."""
+        """(..., zones, E) from arm zones (..., zones, N): every arm of the entry in the zone."""
         return np.stack([np.all(arm_zone[..., list(arms)], axis=-1) for arms in self.arms], axis=-1)
 
     def segment_zones(self, a: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi), each (2, E): the fractions of the segment a + f dq inside each end's zone
-        for each entry (lo > hi: nowhere)."""
+        """(lo, hi), each (zones, E): the fractions of the segment a + f dq inside each end's
+        zone for each entry (lo > hi: nowhere)."""
         lo = np.zeros((2, self.cell.n_arms))
         hi = np.ones((2, self.cell.n_arms))
         for e in range(2):
@@ -88,13 +98,16 @@ class NearEnds:
             lo[e] = np.maximum(lo[e], f_lo.max(axis=1))
             hi[e] = np.minimum(hi[e], f_hi.min(axis=1))
             hi[e, np.any(outside, axis=1)] = -np.inf
+        if self.everywhere:
+            lo = np.concatenate([lo, np.zeros_like(lo[:1])])
+            hi = np.concatenate([hi, np.ones_like(hi[:1])])
         entry_lo = np.stack([lo[:, list(arms)].max(axis=1) for arms in self.arms], axis=1)
         entry_hi = np.stack([hi[:, list(arms)].min(axis=1) for arms in self.arms], axis=1)
         return entry_lo, entry_hi
 
     # --- what is measured and required -------------------------------------------------
     def requirements(self, zone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(need (..., E), fine (..., E)) for entry zones (..., 2, E): what each entry must keep
+        """(need (..., E), fine (..., E)) for entry zones (..., zones, E): what each entry must keep
         and whether it is judged on the fine bound."""
         in_zone = zone & np.isfinite(self.required)
         need = np.min(np.where(in_zone, self.required, np.inf), axis=-2)

@@ -46,6 +46,11 @@ class SamplingSettings:
     # start and goal (and within the joint limits); None: the whole joint range.
     padding: float | None = np.pi / 2
     guide_stride: int = 5  # knots of a guide trajectory between two tree nodes
+    # Where edges are judged on the fine pieces too (``MotionChecker``): "near_ends" (a start or
+    # goal the capsules put inside the margin) or "everywhere" (the real arm's passages; on the
+    # full-range tables 3-5x slower sampling, 2 of cell_obs's 13 unsolved solved but 3 others
+    # lost to the time limit: BENCHMARKS.md, not the default)
+    pieces: str = "near_ends"
 
 
 @dataclass
@@ -224,7 +229,7 @@ def sample_path(problem: Problem, checker: MotionChecker | None = None, salt: in
     """A shortcut RRT-Connect path for ``problem`` (None when none is found in time), the same
     for the same problem and ``salt`` (different salts: different paths, e.g. other homotopies)."""
     s = settings or SamplingSettings()
-    checker = checker or MotionChecker(problem, margin=problem.clearance + s.margin)
+    checker = checker or MotionChecker(problem, margin=problem.clearance + s.margin, pieces=s.pieces)
     seed = problem_seed(problem, salt)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
