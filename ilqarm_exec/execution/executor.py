@@ -324,7 +324,7 @@ class Executor:
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.disable()
-        self.link.loop_thread = threading.get_ident()
+        self.link.claim(threading.get_ident())  # before t0: no drain of another thread in the way
         self._offer, self._result, self._streamed = None, result, (plan, interp, table)
         self._hold_reason, self._standstill = "", None
         try:
@@ -335,7 +335,7 @@ class Executor:
             offer, self._offer = self._offer, None
             if offer is not None:
                 offer.settle("the execution ended")
-            self.link.loop_thread = None
+            self.link.claim(None)
             sys.setswitchinterval(switch)
             if gc_was_enabled:
                 gc.enable()

@@ -120,9 +120,26 @@ subscribers), and what an execution reports to its observer (``Event``, ``Execut
             # a control loop is streaming and drains every period: another thread (a status
             # query) reads the latest reports without the lock, so it never makes the loop wait
             return dict(self.latest)
+        if owner is not None:
+            # the loop itself never waits for the lock: a thread that took it just before the
+            # loop began may be descheduled inside its drain (the loop would stall behind it,
+            # whatever its priority); the reports wait in the channel for the next period
+            if self._lock.acquire(blocking=False):
+                try:
+                    self._drain()
+                finally:
+                    self._lock.release()
+            return dict(self.latest)
         with self._lock:
             self._drain()
             return dict(self.latest)
+
+    def claim(self, thread: int | None) -> None:
+        """Make ``thread`` the one that drains the states (None: any caller again). Returns once
+        no other thread is inside a drain (one that began before the claim finishes first)."""
+        self.loop_thread = thread
+        with self._lock:
+            pass
 
     def wait_ready(self, timeout: float) -> str | None:
         """None when every arm is alive and has reported a state; else what is missing."""
