@@ -6,12 +6,14 @@ on the capsules. Without help, no edge could leave such a start: the sampling st
 baselines would fail a problem the validator and the game accept. So, as the validator does
 (``planner/validate.py``), for each entry (capsule pair) closer than the margin at an end:
 
+* the entry is judged on the better of two lower bounds of the meshes' distance, the capsules'
+  and the fine model's (``planner/fine.py``), all along (the capsules that are fatter than the
+  arm at the end are so elsewhere too: on the capsules alone, a 2 cm margin 0.2 rad away from a
+  start they put at 8 mm failed the baselines on 72 of 165 such instances);
 * while every arm of the entry is within ``NEAR_END_RAD`` (every joint) of its configuration at
-  that end, the entry is judged on the better of two lower bounds of the meshes' distance, the
-  capsules' and the fine model's (``planner/fine.py``), and must keep what the end itself allows:
-  the margin if the end keeps it on that bound, else the clearance if the end keeps that, else
-  the end's own distance less ``END_TOLERANCE``;
-* everywhere else it keeps the margin on the capsules, as every other entry does.
+  that end, it must keep what the end itself allows: the margin if the end keeps it on that
+  bound, else the clearance if the end keeps that, else the end's own distance less
+  ``END_TOLERANCE``; everywhere else the margin, as every other entry.
 
 Along a straight segment the zone of an end is an interval of the segment (a box in joint space
 is convex), and its ends become samples, so no proven interval straddles a zone's border. Inside
@@ -108,10 +110,11 @@ class NearEnds:
     # --- what is measured and required -------------------------------------------------
     def requirements(self, zone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(need (..., E), fine (..., E)) for entry zones (..., zones, E): what each entry must keep
-        and whether it is judged on the fine bound."""
+        and whether it is judged on the fine bound (everywhere: the capsules of an entry they
+        put inside the margin at an end are that much fatter than the arm all along)."""
         in_zone = zone & np.isfinite(self.required)
         need = np.min(np.where(in_zone, self.required, np.inf), axis=-2)
-        return np.where(np.isfinite(need), need, self.margin), np.any(in_zone, axis=-2)
+        return np.where(np.isfinite(need), need, self.margin), np.ones(need.shape, dtype=bool)
 
     def refine(self, dist, q: np.ndarray, fine_mask: np.ndarray) -> np.ndarray:
         """Flat distances (M, K) of ``dist`` at q (M, N, 6), the entries of ``fine_mask``
