@@ -345,6 +345,13 @@ def _per_config_minimum(dist, m: int, names: tuple[str, ...] = ALL_GROUPS) -> np
     raise TypeError("CellCollision.evaluate result without per-group distances")
 
 
+def straight_lines(starts: np.ndarray, goals: np.ndarray, samples: int) -> np.ndarray:
+    """(P, S, N, 6): ``samples`` evenly spaced points (ends included) of each straight joint-space
+    line from starts (P, N, 6) to goals."""
+    s = np.linspace(0.0, 1.0, samples)
+    return starts[:, None] + (goals - starts)[:, None] * s[None, :, None, None]
+
+
 def straight_line_minimum(cell: CellCollision, starts: np.ndarray, goals: np.ndarray,
                           samples: int = 50, chunk: int = 640,
                           stop_at_collision: bool = False,
@@ -355,13 +362,12 @@ def straight_line_minimum(cell: CellCollision, starts: np.ndarray, goals: np.nda
     With ``stop_at_collision`` the pairs after the first colliding one are left at +inf;
     ``exact_below`` as in ``min_distances``.
     """
-    s = np.linspace(0.0, 1.0, samples)
     n_pairs = starts.shape[0]
     out = np.full(n_pairs, np.inf)
     per_chunk = max(1, chunk // samples)
     for lo in range(0, n_pairs, per_chunk):
         a, b = starts[lo:lo + per_chunk], goals[lo:lo + per_chunk]
-        line = a[:, None] + (b - a)[:, None] * s[None, :, None, None]  # (p, S, N, 6)
+        line = straight_lines(a, b, samples)  # (p, S, N, 6)
         d = min_distances(cell, line.reshape(-1, *a.shape[1:]), chunk=len(a) * samples,
                           groups=groups, exact_below=exact_below)
         out[lo:lo + len(a)] = d.reshape(len(a), samples).min(axis=1)
@@ -388,7 +394,7 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
         for _ in range(st.max_batches):
             q = draw_configurations(rng, (2 * st.batch, n), st.joint_range)
             if st.model == "fine":
-                ok = verdict_minimum(cell, q.reshape(-1, n, DOF), st.clearance, st.chunk) > st.clearance
+                ok = verdict_minimum(cell, q, st.clearance, st.chunk) > st.clearance
             else:
                 ok = min_distances(cell, q, st.chunk, exact_below=exact) > st.clearance
             valid = q[ok]
@@ -400,15 +406,12 @@ def generate_instance(scenario: str | Scenario, index: int, seed: int = 0,
             starts, goals = starts[keep], goals[keep]
             if not len(starts):
                 continue
-            line_min = straight_line_minimum(cell, starts, goals, st.line_samples, st.chunk,
-                                             stop_at_collision=True,
-                                             groups=LINE_COLLISION_GROUPS[st.line_collision],
-                                             exact_below=exact)
             groups = LINE_COLLISION_GROUPS[st.line_collision]
+            line_min = straight_line_minimum(cell, starts, goals, st.line_samples, st.chunk,
+                                             stop_at_collision=True, groups=groups, exact_below=exact)
             for k in np.flatnonzero(line_min < 0.0):
                 if st.model == "fine":  # the contact confirmed on the pieces
-                    line = starts[k][None] + (goals[k] - starts[k])[None] * np.linspace(
-                        0.0, 1.0, st.line_samples)[:, None, None]
+                    line = straight_lines(starts[k][None], goals[k][None], st.line_samples)[0]
                     if not verdict_minimum(cell, line, 0.0, st.chunk, groups).min() < 0.0:
                         continue
                 return parse_problem(_problem_dict(name, bases, starts[k], goals[k], obstacles, st,

@@ -21,6 +21,7 @@ from planner.scenarios import (
     get_scenario,
     min_distances,
     ring_bases,
+    straight_lines,
     verdict_minimum,
     write_instances,
 )
@@ -39,8 +40,7 @@ def instances():
 def _line(problem, samples=50):
     start = np.array([a.start for a in problem.arms])
     goal = np.array([a.goal for a in problem.arms])
-    s = np.linspace(0.0, 1.0, samples)
-    return start[None] + (goal - start)[None] * s[:, None, None]
+    return straight_lines(start[None], goal[None], samples)[0]
 
 
 def _line_min(problem, samples=50):

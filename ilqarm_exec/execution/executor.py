@@ -430,7 +430,7 @@ class Executor:
         while True:
             target = t0 + i * period
             _sleep_until(target, self.config.spin_s)
-            late = time.perf_counter() - target
+            late = woke_late = time.perf_counter() - target
             skipped = 0
             if late > period:  # fell behind: count the missed ticks and skip to now
                 skipped = int(late // period)
@@ -439,8 +439,8 @@ class Executor:
                 late -= skipped * period
                 if phase != "stopping":
                     stream.skip(skipped)
-                if late + skipped * period >= STALL_EVENT_S:  # told: an adapter's watchdog may fire
-                    self._event(result, "stall", f"the control loop woke {(late + skipped * period) * 1e3:.0f} ms "
+                if woke_late >= STALL_EVENT_S:  # told: an adapter's watchdog may fire
+                    self._event(result, "stall", f"the control loop woke {woke_late * 1e3:.0f} ms "
                                                  f"late at t = {(i - skipped) * period:.3f} s")
             lateness.append(late)
             stalls.cycle(time.monotonic_ns())

@@ -195,8 +195,9 @@ class MotionChecker:
     def _segment_clear_near(self, a: np.ndarray, dq: np.ndarray, delta: np.ndarray,
                             zone_lo: np.ndarray, zone_hi: np.ndarray) -> bool:
         """``segment_clear`` for a segment that passes near a start or goal the capsules put
-        inside the margin: the same proof, with each near entry's requirement, distance and
-        motion bound inside its zones (``near_ends``; the zones' borders are samples)."""
+        inside the margin: the same proof, the near entries on the better of the two bounds with
+        the larger motion bound, and what they must keep inside their zones (``near_ends``; the
+        zones' borders are samples)."""
         near, margin = self.near, self.margin
         cols = near.entries
         # a near entry's samples may be on the fine bound: its intervals use the larger motion
@@ -217,16 +218,16 @@ class MotionChecker:
             f = fr[:, None, None]  # a zone's border inside the segment keeps the margin already
             zone = (((zone_lo[None] < f) | (zone_lo[None] <= 0.0)) & ((f < zone_hi[None]) | (zone_hi[None] >= 1.0))
                     & some[None])
-            need, fine = near.requirements(zone)  # (S, E)
-            if np.any(fine & (raw[:, cols] < margin)):
-                raw[:, cols] = np.where(fine, near.refine(dist, q, fine)[:, cols], raw[:, cols])
+            need = near.requirements(zone)  # (S, E)
+            if np.any(raw[:, cols] < margin):
+                raw[:, cols] = near.refine(dist, q)[:, cols]
             ok = np.all(np.delete(raw, cols, axis=1) >= margin, axis=1) & np.all(raw[:, cols] >= need, axis=1)
             return raw if bool(np.all(ok)) else None
 
         def required(lo_f: np.ndarray, hi_f: np.ndarray) -> np.ndarray:
             inside = (zone_lo[None] <= lo_f[:, None, None]) & (hi_f[:, None, None] <= zone_hi[None])
             out = np.full((len(lo_f), len(delta)), margin)
-            out[:, cols] = near.requirements(inside)[0]
+            out[:, cols] = near.requirements(inside)
             return out
 
         return self._prove(np.unique(np.concatenate([np.linspace(0.0, 1.0, k0 + 1), borders])),

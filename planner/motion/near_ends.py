@@ -7,17 +7,19 @@ baselines would fail a problem the validator and the game accept. So, as the val
 (``planner/validate.py``), for each entry (capsule pair) closer than the margin at an end:
 
 * the entry is judged on the better of two lower bounds of the meshes' distance, the capsules'
-  and the fine model's (``planner/fine.py``), all along (the capsules that are fatter than the
-  arm at the end are so elsewhere too: on the capsules alone, a 2 cm margin 0.2 rad away from a
-  start they put at 8 mm failed the baselines on 72 of 165 such instances);
+  and the fine model's (``planner/fine.py``), in every state check and along every segment that
+  passes through an end's zone, all of it (the capsules that are fatter than the arm at the end
+  are so beyond the zone too: on the capsules beyond it, a 2 cm margin 0.2 rad away from a start
+  they put at 8 mm failed the baselines on 72 of 165 such instances); a segment that meets no
+  zone keeps the capsules' check (``MotionChecker.segment_clear``);
 * while every arm of the entry is within ``NEAR_END_RAD`` (every joint) of its configuration at
   that end, it must keep what the end itself allows: the margin if the end keeps it on that
   bound, else the clearance if the end keeps that, else the end's own distance less
   ``END_TOLERANCE``; everywhere else the margin, as every other entry.
 
 Along a straight segment the zone of an end is an interval of the segment (a box in joint space
-is convex), and its ends become samples, so no proven interval straddles a zone's border. Inside
-the zone the interval proof uses the larger of the two motion bounds: the capsules'
+is convex), and its ends become samples, so no proven interval straddles a zone's border. The
+near entries' interval proofs use the larger of the two motion bounds: the capsules'
 (``MotionChecker.motion_bounds``) and the fine model's lever bounds (``FineModel.pair_levers``),
 both valid for the larger of the two distances. Entries against a moving sphere keep the
 capsules' verdict (the checker has no time).
@@ -53,6 +55,16 @@ class NearEnds:
             required = np.concatenate([required, np.full((1, len(entries)), margin)])
         self.required = required  # (zones, E)
         self.arms = [checker_entry_arms(cell, layout, int(f)) for f in entries]
+        # ``refined``'s threshold per group entry (G, K): the margin for the near entries
+        below_flat = np.full(raw.shape[1], -np.inf)
+        below_flat[entries] = margin
+        self._below, at = {}, 0
+        for name, shape in layout:
+            size = int(np.prod(shape))
+            self._below[name] = below_flat[at:at + size].reshape(shape)
+            at += size
+        for name in ("self", "inter", "env"):
+            self._below.setdefault(name, -np.inf)
         fine = cell.fine
         self.levers = np.stack([fine.pair_levers(entry_pair(fine, layout, int(f))).ravel() for f in entries])
 
@@ -108,36 +120,27 @@ class NearEnds:
         return entry_lo, entry_hi
 
     # --- what is measured and required -------------------------------------------------
-    def requirements(self, zone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(need (..., E), fine (..., E)) for entry zones (..., zones, E): what each entry must keep
-        and whether it is judged on the fine bound (everywhere: the capsules of an entry they
-        put inside the margin at an end are that much fatter than the arm all along)."""
+    def requirements(self, zone: np.ndarray) -> np.ndarray:
+        """(..., E): what each entry must keep, for entry zones (..., zones, E)."""
         in_zone = zone & np.isfinite(self.required)
         need = np.min(np.where(in_zone, self.required, np.inf), axis=-2)
-        return np.where(np.isfinite(need), need, self.margin), np.ones(need.shape, dtype=bool)
+        return np.where(np.isfinite(need), need, self.margin)
 
-    def refine(self, dist, q: np.ndarray, fine_mask: np.ndarray) -> np.ndarray:
-        """Flat distances (M, K) of ``dist`` at q (M, N, 6), the entries of ``fine_mask``
-        (M, E) raised to the fine model's distance where the capsules are inside the margin."""
-        below_flat = np.full((len(q), sum(int(np.prod(s)) for _, s in self.layout)), -np.inf)
-        below_flat[:, self.entries] = np.where(fine_mask, self.margin, -np.inf)
-        below, at = {}, 0
-        for name, shape in self.layout:
-            size = int(np.prod(shape))
-            below[name] = below_flat[:, at:at + size].reshape((len(q),) + shape)
-            at += size
-        for name in dist.groups():
-            below.setdefault(name, -np.inf)
-        return flat(refined(self.cell.fine, dist, q, below))
+    def refine(self, dist, q: np.ndarray) -> np.ndarray:
+        """Flat distances (M, K) of ``dist`` at q (M, N, 6), the near entries raised to the fine
+        model's distance where the capsules put them inside the margin (the capsules fatter
+        than the arm at an end are so elsewhere too: these are judged on the better bound all
+        along)."""
+        return flat(refined(self.cell.fine, dist, q, self._below))
 
     def config_check(self, raw: np.ndarray, dist, q: np.ndarray) -> np.ndarray:
         """Whether each configuration (M, N, 6) keeps what every entry must (raw: its flat
         capsule distances, (M, K))."""
-        need, fine = self.requirements(self._entry_zones(self._arm_zones_at(q)))
+        need = self.requirements(self._entry_zones(self._arm_zones_at(q)))
         ok = np.all(np.delete(raw, self.entries, axis=1) >= self.margin, axis=1)
         value = raw[:, self.entries]
-        if np.any(fine & (value < self.margin)):
-            value = np.where(fine, self.refine(dist, q, fine)[:, self.entries], value)
+        if np.any(value < self.margin):
+            value = self.refine(dist, q)[:, self.entries]
         return ok & np.all(value >= need, axis=1)
 
     def fine_motion(self, dq: np.ndarray) -> np.ndarray:
